@@ -1,0 +1,1 @@
+"""Differentiable Gaussian rasterization on tensors (knows no model)."""
