@@ -11,9 +11,16 @@ from gsffs.geometry.conventions import (
     w2c_opencv_to_c2w_opengl,
 )
 from gsffs.geometry.pose_error import rotation_error_deg, translation_error
-from gsffs.geometry.posefile import read_poses, write_poses, write_text_atomic
+from gsffs.geometry.posefile import read_poses, write_poses
 from gsffs.geometry.se3 import apply_transform, invert_transform, make_transform, se3_exp, se3_log
-from gsffs.geometry.so3 import check_rotation, matrix_to_quat, quat_to_matrix, skew, so3_exp, so3_log
+from gsffs.geometry.so3 import (
+    check_rotation,
+    matrix_to_quat,
+    quat_to_matrix,
+    skew,
+    so3_exp,
+    so3_log,
+)
 
 __all__ = [
     "PinholeCamera",
@@ -39,5 +46,4 @@ __all__ = [
     "translation_error",
     "w2c_opencv_to_c2w_opengl",
     "write_poses",
-    "write_text_atomic",
 ]

@@ -3,13 +3,12 @@ world-to-camera, COLMAP convention. Lines starting with '#' and blank lines are 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from gsffs.atomic import write_text_atomic
 from gsffs.errors import InputError
 from gsffs.geometry.conventions import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
@@ -28,7 +27,8 @@ def read_poses(path: str | Path) -> dict[str, np.ndarray]:
         if len(parts) != 8:
             raise InputError(
                 f"expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(parts)}: {raw!r}",
-                path, lineno,
+                path,
+                lineno,
             )
         try:
             values = np.array([float(v) for v in parts[1:]])
@@ -59,17 +59,3 @@ def write_poses(path: str | Path, poses: Mapping[str, np.ndarray]) -> None:
         t = np.asarray(w2c)[:3, 3]
         lines.append(name + " " + " ".join(f"{v:.12g}" for v in (*q, *t)))
     write_text_atomic(path, "\n".join(lines) + ("\n" if lines else ""))
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write text to path through a temp file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

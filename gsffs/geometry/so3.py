@@ -84,7 +84,12 @@ def matrix_to_quat(r: torch.Tensor) -> torch.Tensor:
     # Each candidate is 4 * q_k * q (k the pivot component); normalising removes the factor.
     cands.append(
         torch.stack(
-            [1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+            [
+                1 + tr,
+                m[..., 2, 1] - m[..., 1, 2],
+                m[..., 0, 2] - m[..., 2, 0],
+                m[..., 1, 0] - m[..., 0, 1],
+            ],
             -1,
         )
     )
