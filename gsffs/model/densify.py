@@ -1,0 +1,185 @@
+"""Adaptive density control as in 3DGS / GoF: clone, split, prune, opacity reset, and a hard
+cap on the number of Gaussians (users report GoF's count exploding into out-of-memory).
+
+GoF selects Gaussians to densify by the mean view-space gradient norm of their 2D means
+(threshold 2e-4 in NDC units) *or* by the accumulated absolute per-pixel gradient (AbsGS),
+whose threshold is the quantile that selects the same fraction as the plain criterion.
+
+The model's parameters are replaced by new tensors; the Adam moments of surviving Gaussians
+are carried over and new Gaussians start with zero moments, as in the reference code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from gsffs.geometry.so3 import quat_to_matrix
+from gsffs.model.gaussians import GaussianModel
+
+PARAM_NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+
+
+@dataclass
+class DensifyConfig:
+    grad_threshold: float = 2e-4  # mean |d L / d mean2d| in NDC units (3DGS/GoF)
+    use_abs_grad: bool = True  # GoF: also select by the absolute-gradient quantile
+    percent_dense: float = 0.01  # clone below, split above this fraction of the extent
+    min_opacity: float = 0.05  # GoF prunes below 0.05 (3DGS: 0.005)
+    max_screen_radius: float = 20.0  # px, after the first opacity reset
+    max_world_scale: float = 0.1  # fraction of the scene extent
+    split_count: int = 2
+    opacity_reset_value: float = 0.01
+    max_gaussians: int = 1_000_000
+
+
+class DensifyStats:
+    """Per-Gaussian statistics accumulated between densification steps."""
+
+    def __init__(self, n: int) -> None:
+        self.reset(n)
+
+    def reset(self, n: int) -> None:
+        self.grad_sum = torch.zeros(n)
+        self.abs_grad_sum = torch.zeros(n)
+        self.count = torch.zeros(n)
+        self.max_radius = torch.zeros(n)
+
+    def update(
+        self,
+        means2d_grad: torch.Tensor,
+        radii: torch.Tensor,
+        width: int,
+        height: int,
+        abs_grad: torch.Tensor | None = None,
+    ) -> None:
+        """Add one view: pixel-space gradients [N, 2] (abs_grad [N, 2] optional), radii [N]."""
+        visible = radii > 0
+        # Pixel -> NDC units (x_ndc = 2 x / W - 1), so the 3DGS threshold applies.
+        scale = torch.tensor([width / 2.0, height / 2.0])
+        g = (means2d_grad.detach() * scale).norm(dim=-1)
+        self.grad_sum += torch.where(visible, g, torch.zeros_like(g))
+        if abs_grad is not None:
+            ga = (abs_grad.detach() * scale).norm(dim=-1)
+            self.abs_grad_sum += torch.where(visible, ga, torch.zeros_like(ga))
+        self.count += visible.float()
+        self.max_radius = torch.maximum(self.max_radius, radii.detach().float())
+
+
+def _replace_parameters(
+    model: GaussianModel,
+    optimizer: torch.optim.Optimizer | None,
+    keep: torch.Tensor,
+    new_values: dict[str, torch.Tensor] | None,
+) -> None:
+    """Keep the rows ``keep`` of every parameter, append ``new_values`` rows, fix Adam state."""
+    for name in PARAM_NAMES:
+        old = getattr(model, name)
+        tensor = old.detach()[keep]
+        n_new = 0
+        if new_values is not None:
+            tensor = torch.cat([tensor, new_values[name].to(tensor)], 0)
+            n_new = new_values[name].shape[0]
+        param = torch.nn.Parameter(tensor.contiguous())
+        if optimizer is not None:
+            for group in optimizer.param_groups:
+                if group["params"][0] is old:
+                    state = optimizer.state.pop(old, None)
+                    if state:
+                        for key in ("exp_avg", "exp_avg_sq"):
+                            if key in state:
+                                kept = state[key][keep]
+                                pad = torch.zeros(n_new, *kept.shape[1:], dtype=kept.dtype)
+                                state[key] = torch.cat([kept, pad], 0)
+                        optimizer.state[param] = state
+                    group["params"][0] = param
+        setattr(model, name, param)
+
+
+def densify_and_prune(
+    model: GaussianModel,
+    optimizer: torch.optim.Optimizer | None,
+    stats: DensifyStats,
+    cfg: DensifyConfig,
+    scene_extent: float,
+    prune_large: bool,
+    generator: torch.Generator | None = None,
+) -> dict[str, int]:
+    """One densification step. Returns counts {cloned, split, pruned, total}."""
+    n = len(model)
+    mean_grad = stats.grad_sum / stats.count.clamp(min=1)
+    selected = mean_grad >= cfg.grad_threshold
+    if cfg.use_abs_grad and stats.abs_grad_sum.any():
+        mean_abs = stats.abs_grad_sum / stats.count.clamp(min=1)
+        ratio = selected.float().mean()
+        if ratio > 0:
+            threshold = torch.quantile(mean_abs, 1 - float(ratio))
+            selected |= mean_abs >= threshold
+    # Respect the cap: densify the strongest first, within the room left.
+    max_scale = model.scales.detach().max(dim=1).values
+    is_small = max_scale <= cfg.percent_dense * scene_extent
+    room = max(cfg.max_gaussians - n, 0)
+    # A split adds (split_count - 1) net Gaussians, a clone adds one.
+    cost = torch.where(is_small, torch.ones(n), torch.full((n,), cfg.split_count - 1.0))
+    if (cost * selected).sum() > room:
+        order = torch.argsort(
+            torch.where(selected, mean_grad, torch.full_like(mean_grad, -1)), descending=True
+        )
+        budget = torch.cumsum(cost[order] * selected[order], 0) <= room
+        capped = torch.zeros(n, dtype=torch.bool)
+        capped[order[budget]] = True
+        selected &= capped
+    clone = selected & is_small
+    split = selected & ~is_small
+
+    with torch.no_grad():
+        new: dict[str, list[torch.Tensor]] = {k: [] for k in PARAM_NAMES}
+        for name in PARAM_NAMES:
+            new[name].append(getattr(model, name)[clone])
+        # Split: sample new centres inside the Gaussian, shrink scales by 0.8 * count.
+        k = cfg.split_count
+        if split.any():
+            scales = model.scales[split].repeat(k, 1)
+            rot = quat_to_matrix(model.quats[split]).repeat(k, 1, 1)
+            offsets = torch.randn(scales.shape, generator=generator) * scales
+            centres = model.means[split].repeat(k, 1) + (rot @ offsets[..., None])[..., 0]
+            new["means"].append(centres)
+            new["log_scales"].append(torch.log(scales / (0.8 * k)))
+            for name in ("quats", "opacity_logits", "sh_dc", "sh_rest"):
+                new[name].append(
+                    getattr(model, name)[split].repeat(k, *[1] * (getattr(model, name).dim() - 1))
+                )
+        new_values = {name: torch.cat(parts, 0) for name, parts in new.items()}
+
+    # Prune: split originals, transparent, and (after an opacity reset) oversized Gaussians.
+    opac = model.opacities.detach()
+    prune = split | (opac < cfg.min_opacity)
+    if prune_large:
+        prune |= stats.max_radius > cfg.max_screen_radius
+        prune |= max_scale > cfg.max_world_scale * scene_extent
+    keep = ~prune
+    _replace_parameters(model, optimizer, keep, new_values)
+    n_total = len(model)
+    stats.reset(n_total)  # statistics restart after each densification, as in 3DGS
+    return {
+        "cloned": int(clone.sum()),
+        "split": int(split.sum()),
+        "pruned": int((prune & ~split).sum()),
+        "total": n_total,
+    }
+
+
+def reset_opacity(
+    model: GaussianModel, optimizer: torch.optim.Optimizer | None, value: float
+) -> None:
+    """Clamp opacities to at most ``value`` and clear their Adam moments (3DGS opacity reset)."""
+    with torch.no_grad():
+        cap = torch.logit(torch.tensor(value))
+        model.opacity_logits.data = torch.minimum(model.opacity_logits.data, cap)
+    if optimizer is not None:
+        state = optimizer.state.get(model.opacity_logits)
+        if state:
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    state[key].zero_()

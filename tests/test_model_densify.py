@@ -1,0 +1,88 @@
+"""Densification: clone / split / prune decisions, Adam state surgery, the Gaussian cap."""
+
+from __future__ import annotations
+
+import torch
+
+from gsffs.model.densify import DensifyConfig, DensifyStats, densify_and_prune, reset_opacity
+from gsffs.model.gaussians import GaussianModel
+
+
+def _model(n: int, scale: float) -> GaussianModel:
+    means = torch.randn(n, 3)
+    return GaussianModel(
+        means,
+        torch.full((n, 3), float(torch.log(torch.tensor(scale)))),
+        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.full((n,), 2.0),  # opacity ~0.88
+        torch.zeros(n, 3),
+        torch.zeros(n, 3, 3),
+    )
+
+
+def _optimizer(model: GaussianModel) -> torch.optim.Adam:
+    opt = torch.optim.Adam([{"params": [p], "lr": 1e-3} for p in model.parameters()])
+    loss = sum((p**2).sum() for p in model.parameters())
+    loss.backward()
+    opt.step()
+    return opt
+
+
+def _stats(n: int, hot: torch.Tensor) -> DensifyStats:
+    stats = DensifyStats(n)
+    grad = torch.where(hot[:, None], torch.full((n, 2), 1e-3), torch.full((n, 2), 1e-7))
+    stats.update(grad, torch.full((n,), 3), width=2, height=2)
+    return stats
+
+
+def test_small_hot_gaussians_are_cloned_large_ones_split():
+    cfg = DensifyConfig(use_abs_grad=False)
+    small, large = _model(10, 0.001), _model(10, 0.5)
+    hot = torch.zeros(10, dtype=torch.bool)
+    hot[:4] = True
+    out = densify_and_prune(small, None, _stats(10, hot), cfg, scene_extent=1.0, prune_large=False)
+    assert out == {"cloned": 4, "split": 0, "pruned": 0, "total": 14}
+    before = large.scales.detach().clone()
+    out = densify_and_prune(large, None, _stats(10, hot), cfg, scene_extent=1.0, prune_large=False)
+    assert out == {"cloned": 0, "split": 4, "pruned": 0, "total": 14}
+    # The 8 children sit at the end with scales shrunk by 1 / (0.8 * 2).
+    assert torch.allclose(large.scales[-8:], before[:1].expand(8, 3) / 1.6)
+
+
+def test_prune_transparent_and_oversized_and_adam_state_follows():
+    model = _model(6, 0.001)
+    with torch.no_grad():
+        model.opacity_logits[0] = -10.0  # transparent
+        model.log_scales[1] = 0.0  # scale 1 > 0.1 * extent
+    opt = _optimizer(model)
+    avg_before = opt.state[model.means]["exp_avg"].clone()
+    stats = _stats(6, torch.zeros(6, dtype=torch.bool))
+    out = densify_and_prune(model, opt, stats, DensifyConfig(), scene_extent=1.0, prune_large=True)
+    assert out["pruned"] == 2 and len(model) == 4
+    assert torch.equal(opt.state[model.means]["exp_avg"], avg_before[2:])
+    assert all(
+        g["params"][0] is p for g, p in zip(opt.param_groups, model.parameters(), strict=True)
+    )
+    loss = sum((p**2).sum() for p in model.parameters())
+    loss.backward()
+    opt.step()  # the optimiser still works on the new parameters
+
+
+def test_cap_limits_growth_and_keeps_strongest():
+    model = _model(10, 0.001)
+    stats = DensifyStats(10)
+    grad = torch.linspace(1e-3, 2e-3, 10)[:, None].repeat(1, 2)
+    stats.update(grad, torch.full((10,), 3), width=2, height=2)
+    cfg = DensifyConfig(use_abs_grad=False, max_gaussians=13)
+    means_before = model.means.detach().clone()
+    out = densify_and_prune(model, None, stats, cfg, scene_extent=1.0, prune_large=False)
+    assert out["total"] == 13 and out["cloned"] == 3
+    assert torch.equal(model.means[-3:], means_before[-3:])  # the three largest gradients
+
+
+def test_opacity_reset():
+    model = _model(5, 0.01)
+    opt = _optimizer(model)
+    reset_opacity(model, opt, 0.01)
+    assert torch.all(model.opacities <= 0.01 + 1e-6)
+    assert torch.all(opt.state[model.opacity_logits]["exp_avg"] == 0)
