@@ -1,0 +1,45 @@
+"""Photometric losses against direct computations."""
+
+from __future__ import annotations
+
+import torch
+
+from gsffs.train.losses import photometric_loss, psnr, ssim, ssim_map
+
+
+def test_ssim_matches_direct_formula_at_an_interior_pixel():
+    torch.manual_seed(0)
+    a, b = torch.rand(21, 23, 2, dtype=torch.float64), torch.rand(21, 23, 2, dtype=torch.float64)
+    assert torch.isclose(ssim(a, a), torch.tensor(1.0, dtype=torch.float64))
+    # Direct: Gaussian-weighted means, variances and covariance in the 11x11 window at (10, 11).
+    x = torch.arange(11, dtype=torch.float64) - 5
+    g = torch.exp(-(x**2) / (2 * 1.5**2))
+    w = (g[:, None] * g[None, :]) / (g.sum() ** 2)
+    pa, pb = a[5:16, 6:17, 1], b[5:16, 6:17, 1]
+    mu_a, mu_b = (w * pa).sum(), (w * pb).sum()
+    var_a, var_b = (w * pa**2).sum() - mu_a**2, (w * pb**2).sum() - mu_b**2
+    cov = (w * pa * pb).sum() - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    direct = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / (
+        (mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2)
+    )
+    assert torch.isclose(ssim_map(a, b)[1, 10, 11], direct)
+
+
+def test_photometric_loss_l1_part_and_mask():
+    target = torch.zeros(16, 16, 3)
+    render = torch.full((16, 16, 3), 0.5)
+    loss_l1_only = photometric_loss(render, target, lambda_dssim=0.0)
+    assert torch.isclose(loss_l1_only, torch.tensor(0.5))
+    mask = torch.zeros(16, 16, dtype=torch.bool)
+    mask[:8] = True
+    render2 = render.clone()
+    render2[8:] = 10.0  # masked-out pixels do not count
+    assert torch.isclose(
+        photometric_loss(render2, target, mask, lambda_dssim=0.0), torch.tensor(0.5)
+    )
+
+
+def test_psnr():
+    target = torch.zeros(4, 4, 3)
+    assert abs(psnr(torch.full((4, 4, 3), 0.1), target) - 20.0) < 1e-4
