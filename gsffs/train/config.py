@@ -1,0 +1,114 @@
+"""Training configuration: one typed config, two named profiles.
+
+``paper``: the paper's numbers (METHOD_NOTES 2): 50k iterations, photometric only until 15k,
+densification until 15k (every 600 until 7.5k, 400 after), images downscaled x4 until 7.5k,
+GoF regularisers from 15k to the end; learning rates as GoF.
+``cpu``: the same schedule in proportion, sized so that fox's geometry phase at 1/8
+resolution trains in under 20 minutes on a 2-core CPU.
+
+Iteration counts are absolute; ``profile(name)`` builds them from one scale factor so the
+proportions stay the paper's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from gsffs.model.densify import DensifyConfig
+
+
+@dataclass
+class GeometryConfig:
+    """The photometric (GoF) phase and what continues through the joint phase."""
+
+    iterations: int = 15_000  # end of the geometry phase (= start of the joint phase)
+    sh_degree: int = 3
+    sh_degree_interval: int = 1000  # raise the active SH degree every this many iterations
+    densify_from: int = 500
+    densify_until: int = 15_000
+    densify_interval: int = 600
+    densify_interval_late: int = 400
+    densify_late_from: int = 7_500
+    opacity_reset_interval: int = 3_000
+    downscale: int = 4  # train on images downscaled by this factor ...
+    downscale_until: int = 7_500  # ... until this iteration
+    regularize_from: int = 15_000  # GoF depth-distortion and depth-normal losses from here
+    render_mode: str = "gof"  # "gof" (ray-Gaussian) or "ewa" (plain 3DGS)
+    lambda_dssim: float = 0.2
+    lambda_distortion: float = 100.0
+    lambda_normal: float = 0.05
+    lambda_depth: float = 0.05  # depth prior where the scene has depth
+    appearance_embedding: bool = False  # per-image affine colour (illumination change)
+    random_background: bool = False
+    # Learning rates (GoF = 3DGS); means' rate is multiplied by the scene extent.
+    lr_means: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 2.5e-3 / 20
+    lr_appearance: float = 1e-3
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+
+
+@dataclass
+class TrainConfig:
+    profile: str = "paper"
+    total_iterations: int = 50_000
+    image_downscale: float = 1.0  # working resolution: native size / this
+    max_image_size: int = 0  # if > 0, the longer side is at most this (after image_downscale)
+    seed: int = 0
+    checkpoint_interval: int = 1_000
+    preview_interval: int = 1_000
+    log_interval: int = 10
+    n_threads: int = 0  # 0 = all cores
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+
+
+def _scaled(cfg: TrainConfig, factor: float) -> TrainConfig:
+    """Every iteration count of ``cfg`` multiplied by ``factor`` (at least 1)."""
+
+    def s(v: int) -> int:
+        return max(1, int(round(v * factor)))
+
+    g = cfg.geometry
+    g.iterations, g.densify_from, g.densify_until = (
+        s(g.iterations),
+        s(g.densify_from),
+        s(g.densify_until),
+    )
+    g.densify_interval, g.densify_interval_late = s(g.densify_interval), s(g.densify_interval_late)
+    g.densify_late_from, g.opacity_reset_interval = (
+        s(g.densify_late_from),
+        s(g.opacity_reset_interval),
+    )
+    g.downscale_until, g.regularize_from = s(g.downscale_until), s(g.regularize_from)
+    g.sh_degree_interval = s(g.sh_degree_interval)
+    cfg.total_iterations = s(cfg.total_iterations)
+    cfg.checkpoint_interval, cfg.preview_interval = (
+        s(cfg.checkpoint_interval),
+        s(cfg.preview_interval),
+    )
+    return cfg
+
+
+PROFILES = ("paper", "cpu")
+
+
+def profile(name: str) -> TrainConfig:
+    """The named profile's config (see the module docstring)."""
+    if name == "paper":
+        return TrainConfig()
+    if name == "cpu":
+        # One fifth of the paper's schedule. The GoF regularisers start two thirds into the
+        # geometry phase instead of at its end, so that a geometry-only run is GoF-regularised
+        # too (the paper switches them on together with the feature losses, at 15k of 50k).
+        cfg = _scaled(TrainConfig(profile="cpu"), 0.2)
+        cfg.geometry.regularize_from = int(cfg.geometry.iterations * 2 / 3)
+        cfg.geometry.densify.max_gaussians = 150_000
+        cfg.log_interval = 10
+        return cfg
+    from gsffs.errors import InputError
+
+    raise InputError(f"unknown profile {name!r}; choose one of {PROFILES}")

@@ -1,0 +1,94 @@
+"""Rendering a trained scene at a split's poses, and novel-view evaluation (PSNR, SSIM)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gsffs.data import Scene
+from gsffs.model.scene_file import SceneModel
+from gsffs.render import RenderOutput, rasterize
+from gsffs.train.losses import psnr, ssim
+
+
+def render_image(
+    model: SceneModel, scene: Scene, i: int, n_threads: int | None = None
+) -> RenderOutput:
+    """Render image i of ``scene`` (its pose and working-resolution camera) from ``model``."""
+    g = model.gaussians
+    w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
+    center = -(w2c[:3, :3].T @ w2c[:3, 3])
+    with torch.no_grad():
+        return rasterize(
+            g.means,
+            g.unit_quats,
+            g.scales,
+            g.opacities,
+            g.colors(center),
+            w2c,
+            scene.cameras[i],
+            filter_3d=model.filter_3d,
+            n_threads=n_threads,
+        )
+
+
+def _to_png(path: Path, img: np.ndarray) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
+
+
+def depth_to_rgb(depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Colour-map a depth image (turbo, near = red... far = blue), background black."""
+    import matplotlib
+
+    valid = alpha > 0.5
+    out = np.zeros((*depth.shape, 3), np.float32)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [2, 98])
+        t = np.clip((depth - lo) / max(hi - lo, 1e-9), 0, 1)
+        out = matplotlib.colormaps["turbo"](1 - t)[..., :3].astype(np.float32)
+        out[~valid] = 0
+    return out
+
+
+def render_split(
+    model: SceneModel, scene: Scene, indices: list[int], out_dir: str | Path
+) -> list[Path]:
+    """Write RGB and depth PNGs (and normals where the render provides them) per image."""
+    out_dir = Path(out_dir)
+    written = []
+    for i in indices:
+        out = render_image(model, scene, i)
+        stem = Path(scene.names[i]).stem
+        rgb = out.render.clamp(0, 1).numpy()
+        _to_png(out_dir / f"{stem}_rgb.png", rgb)
+        _to_png(out_dir / f"{stem}_depth.png", depth_to_rgb(out.depth.numpy(), out.alpha.numpy()))
+        written += [out_dir / f"{stem}_rgb.png", out_dir / f"{stem}_depth.png"]
+        normals = out.extras.get("normals")
+        if normals is not None:
+            _to_png(out_dir / f"{stem}_normal.png", (normals.numpy() + 1) / 2)
+            written.append(out_dir / f"{stem}_normal.png")
+    return written
+
+
+def evaluate_nvs(model: SceneModel, scene: Scene, indices: list[int]) -> dict:
+    """PSNR and SSIM per image and their means, against the scene's real images."""
+    per_image = []
+    for i in indices:
+        out = render_image(model, scene, i)
+        target = torch.from_numpy(scene.load_image(i))
+        pred = out.render.clamp(0, 1)
+        per_image.append(
+            {"name": scene.names[i], "psnr": psnr(pred, target), "ssim": float(ssim(pred, target))}
+        )
+    return {
+        "num_images": len(per_image),
+        "mean_psnr": float(np.mean([r["psnr"] for r in per_image])) if per_image else float("nan"),
+        "mean_ssim": float(np.mean([r["ssim"] for r in per_image])) if per_image else float("nan"),
+        "lpips": None,  # no LPIPS weights can be downloaded here; see the issue note
+        "images": per_image,
+    }

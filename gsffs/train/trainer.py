@@ -1,0 +1,441 @@
+"""Training of the scene's Gaussians from posed images (the geometry phase, GoF style).
+
+A run folder holds everything a run makes:
+
+    RUN/config.json                 the resolved TrainConfig
+    RUN/checkpoints/latest.safetensors   Gaussians + Adam state + RNG + iteration (atomic)
+    RUN/previews/iter_XXXXXX.png    periodic renders of a fixed mapping view
+    RUN/metrics.jsonl               one line per log interval
+    RUN/sfm/                        SfM points made from the images when the scene has none
+    RUN/model/gaussians.ply         the final Gaussians (standard 3DGS layout)
+    RUN/model/scene.safetensors     the final model (Gaussians + 3D filter), meta in JSON
+
+``--resume`` continues from ``latest.safetensors`` with the same trajectory: the image order
+and every random draw come from one generator whose state is checkpointed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gsffs.atomic import write_text_atomic
+from gsffs.configs import to_dict
+from gsffs.data import Scene
+from gsffs.data.triangulate import ensure_points
+from gsffs.errors import InputError
+from gsffs.geometry.camera import PinholeCamera
+from gsffs.model.densify import DensifyStats, densify_and_prune, reset_opacity
+from gsffs.model.filter3d import compute_3d_filter
+from gsffs.model.gaussians import GaussianModel, load_checkpoint, save_checkpoint
+from gsffs.render import rasterize
+from gsffs.train.config import TrainConfig
+from gsffs.train.losses import photometric_loss, psnr
+
+MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (e.g. the loss stays NaN); the message says why."""
+
+
+@dataclass
+class View:
+    """One training image at one resolution, cached in memory."""
+
+    index: int
+    image: torch.Tensor  # [H, W, 3] float32
+    camera: PinholeCamera
+    w2c: torch.Tensor  # [4, 4] float32
+    center: torch.Tensor  # [3]
+    depth: torch.Tensor | None  # [H, W] metres, NaN invalid
+    mask: torch.Tensor | None  # [H, W] bool
+
+
+def _resize(img: np.ndarray, factor: int, nearest: bool = False) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    size = (max(1, w // factor), max(1, h // factor))
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+    return cv2.resize(img, size, interpolation=interp)
+
+
+def load_views(scene: Scene, indices: list[int], factor: int = 1) -> list[View]:
+    """The images of ``indices``, downscaled by an integer ``factor``, as tensors."""
+    views = []
+    for i in indices:
+        img = scene.load_image(i)
+        cam = scene.cameras[i]
+        depth = scene.load_depth(i) if scene.has_depth else None
+        mask = scene.load_mask(i) if scene.has_masks else None
+        if factor > 1:
+            img = _resize(img, factor)
+            cam = cam.scaled(img.shape[1], img.shape[0])
+            if depth is not None:
+                depth = _resize(depth, factor, nearest=True)
+            if mask is not None:
+                mask = _resize(mask.astype(np.uint8), factor, nearest=True).astype(bool)
+        w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
+        center = -(w2c[:3, :3].T @ w2c[:3, 3])
+        views.append(
+            View(
+                i,
+                torch.from_numpy(np.ascontiguousarray(img)),
+                cam,
+                w2c,
+                center,
+                None if depth is None else torch.from_numpy(depth),
+                None if mask is None else torch.from_numpy(mask),
+            )
+        )
+    return views
+
+
+def camera_extent(scene: Scene, indices: list[int]) -> float:
+    """3DGS's scene extent: 1.1 x the largest distance of a camera centre from their mean."""
+    c = scene.centers[indices]
+    return float(1.1 * np.linalg.norm(c - c.mean(0), axis=1).max()) or 1.0
+
+
+class AppearanceEmbedding(torch.nn.Module):
+    """Per-training-image affine colour transform (training only): rgb' = A rgb + b."""
+
+    def __init__(self, n_images: int) -> None:
+        super().__init__()
+        self.matrix = torch.nn.Parameter(torch.eye(3).repeat(n_images, 1, 1))
+        self.bias = torch.nn.Parameter(torch.zeros(n_images, 3))
+
+    def forward(self, rgb: torch.Tensor, image_slot: int) -> torch.Tensor:
+        return rgb @ self.matrix[image_slot].T + self.bias[image_slot]
+
+
+class GeometryTrainer:
+    """Trains a GaussianModel on a scene's mapping images; see the module docstring."""
+
+    def __init__(self, scene: Scene, cfg: TrainConfig, run_dir: str | Path) -> None:
+        self.scene = scene
+        self.cfg = cfg
+        self.g = cfg.geometry
+        self.run_dir = Path(run_dir)
+        self.indices = scene.split("mapping") or list(range(len(scene)))
+        if not self.indices:
+            raise InputError(
+                "the scene has no mapping images to train on", scene.source.get("path")
+            )
+        if self.g.render_mode not in ("ewa", "gof"):
+            raise InputError(
+                f"geometry.render_mode must be 'ewa' or 'gof', got {self.g.render_mode!r}"
+            )
+        if cfg.n_threads > 0:
+            torch.set_num_threads(cfg.n_threads)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.extent = camera_extent(scene, self.indices)
+        self.iteration = 0
+        self.bad_steps = 0
+        self._views: dict[int, list[View]] = {}
+        self._order: list[int] = []
+
+    # ---- setup ----------------------------------------------------------------------------
+    def init_model(self) -> None:
+        scene = self.scene
+        if scene.points is None or len(scene.points) == 0:
+            scene = ensure_points(scene, self.run_dir / "sfm")
+            self.scene = scene
+        if scene.points is None or len(scene.points) == 0:
+            raise InputError(
+                "the scene has no SfM points and none could be triangulated from its images",
+                scene.source.get("path"),
+            )
+        self.model = GaussianModel.from_points(scene.points, scene.colors, self.g.sh_degree)
+        n_slots = len(self.indices) if self.g.appearance_embedding else 0
+        self.appearance = AppearanceEmbedding(n_slots) if n_slots else None
+        self.optimizer = self._make_optimizer()
+        self.stats = DensifyStats(len(self.model))
+        self.update_filter()
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        g = self.g
+        lrs = {
+            "means": g.lr_means * self.extent,
+            "log_scales": g.lr_scales,
+            "quats": g.lr_quats,
+            "opacity_logits": g.lr_opacity,
+            "sh_dc": g.lr_sh_dc,
+            "sh_rest": g.lr_sh_rest,
+        }
+        groups = [
+            {"params": [getattr(self.model, name)], "lr": lr, "name": name}
+            for name, lr in lrs.items()
+        ]
+        if self.appearance is not None:
+            groups.append(
+                {
+                    "params": list(self.appearance.parameters()),
+                    "lr": g.lr_appearance,
+                    "name": "appearance",
+                }
+            )
+        return torch.optim.Adam(groups, eps=1e-15)
+
+    def update_filter(self) -> None:
+        views = self.views(1)
+        self.filter_3d = compute_3d_filter(
+            self.model.means, [v.w2c.numpy() for v in views], [v.camera for v in views]
+        )
+
+    def views(self, factor: int) -> list[View]:
+        if factor not in self._views:
+            self._views[factor] = load_views(self.scene, self.indices, factor)
+        return self._views[factor]
+
+    # ---- schedule -------------------------------------------------------------------------
+    def _means_lr(self, it: int) -> float:
+        """Log-linear decay of the position learning rate over the whole run (3DGS)."""
+        t = min(it / max(self.cfg.total_iterations, 1), 1.0)
+        lr0, lr1 = self.g.lr_means * self.extent, self.g.lr_means_final * self.extent
+        return math.exp((1 - t) * math.log(lr0) + t * math.log(lr1))
+
+    def _next_slot(self) -> int:
+        if not self._order:
+            self._order = torch.randperm(len(self.indices), generator=self.generator).tolist()
+        return self._order.pop()
+
+    def _densify_interval(self, it: int) -> int:
+        return (
+            self.g.densify_interval
+            if it < self.g.densify_late_from
+            else self.g.densify_interval_late
+        )
+
+    # ---- one step -------------------------------------------------------------------------
+    def render_view(self, view: View, sh_degree: int | None = None):
+        model = self.model
+        colors = model.colors(view.center, sh_degree)
+        return rasterize(
+            model.means,
+            model.unit_quats,
+            model.scales,
+            model.opacities,
+            colors,
+            view.w2c,
+            view.camera,
+            filter_3d=self.filter_3d,
+            n_threads=self.cfg.n_threads or None,
+        )
+
+    def step(self) -> dict[str, float]:
+        it = self.iteration
+        g = self.g
+        factor = g.downscale if it < g.downscale_until else 1
+        slot = self._next_slot()
+        view = self.views(factor)[slot]
+        sh_degree = min(it // g.sh_degree_interval, g.sh_degree)
+        for group in self.optimizer.param_groups:
+            if group["name"] == "means":
+                group["lr"] = self._means_lr(it)
+
+        out = self.render_view(view, sh_degree)
+        rgb = out.render
+        if self.appearance is not None:
+            rgb = self.appearance(rgb, slot)
+        loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
+        terms = {"rgb": float(loss.detach())}
+        if view.depth is not None and g.lambda_depth > 0:
+            valid = torch.isfinite(view.depth) & (out.alpha.detach() > 0.5)
+            if valid.any():
+                d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
+                loss = loss + g.lambda_depth * d_loss
+                terms["depth"] = float(d_loss.detach())
+
+        if not torch.isfinite(loss):
+            self.optimizer.zero_grad(set_to_none=True)
+            self.bad_steps += 1
+            if self.bad_steps >= MAX_BAD_STEPS:
+                raise TrainingError(
+                    f"the loss was NaN/Inf for {self.bad_steps} consecutive steps (last at "
+                    f"iteration {it}); the last good checkpoint is in "
+                    f"{self.run_dir / 'checkpoints'}"
+                )
+            self.iteration += 1
+            return {"skipped": 1.0, **terms}
+        self.bad_steps = 0
+        loss.backward()
+
+        with torch.no_grad():
+            if it < g.densify_until:
+                grad = out.means2d_grad()
+                if grad is not None:
+                    self.stats.update(grad, out.radii, out.width, out.height)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+
+        it1 = it + 1
+        if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
+            prune_large = it1 > g.opacity_reset_interval
+            densify_and_prune(
+                self.model,
+                self.optimizer,
+                self.stats,
+                g.densify,
+                self.extent,
+                prune_large,
+                self.generator,
+            )
+            self.update_filter()
+        elif it1 % 100 == 0 and it1 >= g.densify_until:
+            self.update_filter()  # GoF keeps the filter current after densification ends
+        if it1 < g.densify_until and it1 % g.opacity_reset_interval == 0:
+            reset_opacity(self.model, self.optimizer, g.densify.opacity_reset_value)
+        self.iteration = it1
+        terms["loss"] = float(loss.detach())
+        terms["psnr"] = psnr(rgb, view.image)
+        return terms
+
+    # ---- checkpoints ----------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoints" / "latest.safetensors"
+
+    def save_checkpoint(self) -> None:
+        tensors = self.model.tensors()
+        tensors["filter_3d"] = self.filter_3d.contiguous()
+        names = {id(p): grp["name"] for grp in self.optimizer.param_groups for p in grp["params"]}
+        steps = {}
+        for grp in self.optimizer.param_groups:
+            for k, p in enumerate(grp["params"]):
+                state = self.optimizer.state.get(p)
+                if not state:
+                    continue
+                key = f"{names[id(p)]}.{k}"
+                tensors[f"adam.{key}.exp_avg"] = state["exp_avg"].contiguous()
+                tensors[f"adam.{key}.exp_avg_sq"] = state["exp_avg_sq"].contiguous()
+                steps[key] = float(state["step"])
+        if self.appearance is not None:
+            tensors["appearance.matrix"] = self.appearance.matrix.detach().contiguous()
+            tensors["appearance.bias"] = self.appearance.bias.detach().contiguous()
+        for name in ("grad_sum", "abs_grad_sum", "count", "max_radius"):
+            tensors[f"densify.{name}"] = getattr(self.stats, name).contiguous()
+        tensors["rng.generator"] = self.generator.get_state()
+        tensors["rng.torch"] = torch.get_rng_state()
+        meta = {
+            "iteration": self.iteration,
+            "order": self._order,
+            "adam_steps": steps,
+            "config": to_dict(self.cfg),
+            "extent": self.extent,
+        }
+        save_checkpoint(self.checkpoint_path, tensors, meta)
+
+    def load_checkpoint(self) -> None:
+        tensors, meta = load_checkpoint(self.checkpoint_path)
+        self.model = GaussianModel.from_tensors(tensors)
+        self.filter_3d = tensors["filter_3d"]
+        self.appearance = None
+        if "appearance.matrix" in tensors:
+            self.appearance = AppearanceEmbedding(tensors["appearance.matrix"].shape[0])
+            with torch.no_grad():
+                self.appearance.matrix.copy_(tensors["appearance.matrix"])
+                self.appearance.bias.copy_(tensors["appearance.bias"])
+        self.optimizer = self._make_optimizer()
+        for grp in self.optimizer.param_groups:
+            for k, p in enumerate(grp["params"]):
+                key = f"{grp['name']}.{k}"
+                if f"adam.{key}.exp_avg" in tensors:
+                    self.optimizer.state[p] = {
+                        "step": torch.tensor(meta["adam_steps"][key]),
+                        "exp_avg": tensors[f"adam.{key}.exp_avg"].clone(),
+                        "exp_avg_sq": tensors[f"adam.{key}.exp_avg_sq"].clone(),
+                    }
+        self.stats = DensifyStats(len(self.model))
+        for name in ("grad_sum", "abs_grad_sum", "count", "max_radius"):
+            setattr(self.stats, name, tensors[f"densify.{name}"].clone())
+        self.generator.set_state(tensors["rng.generator"])
+        torch.set_rng_state(tensors["rng.torch"])
+        self.iteration = int(meta["iteration"])
+        self._order = list(meta["order"])
+
+    # ---- outputs --------------------------------------------------------------------------
+    def save_preview(self) -> Path:
+        from PIL import Image
+
+        view = self.views(1)[0]
+        with torch.no_grad():
+            rgb = self.render_view(view).render.clamp(0, 1)
+        both = torch.cat([view.image, rgb], 1).numpy()
+        path = self.run_dir / "previews" / f"iter_{self.iteration:06d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray((both * 255 + 0.5).astype(np.uint8)).save(path)
+        return path
+
+    def save_model(self) -> None:
+        model_dir = self.run_dir / "model"
+        self.model.save_ply(model_dir / "gaussians.ply")
+        tensors = self.model.tensors()
+        tensors["filter_3d"] = self.filter_3d.contiguous()
+        meta = {
+            "kind": "gsffs.scene",
+            "iteration": self.iteration,
+            "sh_degree": self.model.sh_degree,
+            "extent": self.extent,
+            "render_mode": self.g.render_mode,
+            "config": to_dict(self.cfg),
+            "data": str(self.scene.source.get("path")),
+        }
+        save_checkpoint(model_dir / "scene.safetensors", tensors, meta)
+
+    # ---- the loop -------------------------------------------------------------------------
+    def train(self, until: int | None = None, resume: bool = False, progress: bool = True) -> dict:
+        """Train to iteration ``until`` (default: the end of the geometry phase)."""
+        from tqdm import tqdm
+
+        until = self.g.iterations if until is None else until
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.run_dir / "config.json", json.dumps(to_dict(self.cfg), indent=2))
+        if resume and self.checkpoint_path.is_file():
+            self.load_checkpoint()
+        else:
+            self.init_model()
+        start = self.iteration
+        t0 = time.perf_counter()
+        metrics_path = self.run_dir / "metrics.jsonl"
+        bar = tqdm(total=until, initial=start, disable=not progress, desc="geometry", unit="it")
+        last: dict[str, float] = {}
+        try:
+            while self.iteration < until:
+                terms = self.step()
+                last = terms
+                it = self.iteration
+                if it % self.cfg.log_interval == 0 or it == until:
+                    record = {"iteration": it, "gaussians": len(self.model), **terms}
+                    record["elapsed_s"] = time.perf_counter() - t0
+                    with open(metrics_path, "a") as f:
+                        f.write(json.dumps(record) + "\n")
+                    bar.set_postfix(
+                        loss=f"{terms.get('loss', float('nan')):.4f}",
+                        psnr=f"{terms.get('psnr', float('nan')):.2f}",
+                        n=len(self.model),
+                        refresh=False,
+                    )
+                bar.update(1)
+                if it % self.cfg.checkpoint_interval == 0 and it < until:
+                    self.save_checkpoint()
+                if self.cfg.preview_interval and it % self.cfg.preview_interval == 0:
+                    self.save_preview()
+        finally:
+            bar.close()
+        self.save_checkpoint()
+        self.save_model()
+        return {
+            "iterations": self.iteration,
+            "gaussians": len(self.model),
+            "seconds": time.perf_counter() - t0,
+            "last": last,
+        }

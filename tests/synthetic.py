@@ -1,0 +1,88 @@
+"""A small posed scene made in the test: coloured Gaussians rendered by gsffs's own rasterizer,
+written as a COLMAP text model (with the Gaussian centres as SfM points) + PNG images, so the
+ordinary reader path loads it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from gsffs.geometry import matrix_to_quat_wxyz
+from gsffs.render import rasterize
+
+
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-to-camera (OpenCV axes) of a camera at ``center`` looking at ``target``, y down."""
+    z = target - center
+    z = z / np.linalg.norm(z)
+    x = np.cross(np.array([0.0, -1.0, 0.0]), z)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    rot = np.stack([x, y, z])
+    w2c = np.eye(4)
+    w2c[:3, :3] = rot
+    w2c[:3, 3] = -rot @ center
+    return w2c
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:.12f}" for v in values)
+
+
+def make_scene(
+    root: Path,
+    n_views: int = 8,
+    n_gaussians: int = 400,
+    width: int = 64,
+    height: int = 48,
+    seed: int = 0,
+) -> Path:
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-1, 1, (n_gaussians, 3)) * np.array([1.0, 0.7, 0.3])
+    scales = np.exp(rng.uniform(np.log(0.04), np.log(0.12), (n_gaussians, 3)))
+    quats = rng.normal(size=(n_gaussians, 4))
+    colors = rng.uniform(0.05, 0.95, (n_gaussians, 3))
+    opac = rng.uniform(0.6, 0.95, n_gaussians)
+    fx = fy = 60.0
+    cx, cy = width / 2 + 1.3, height / 2 - 0.7
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "sparse" / "0").mkdir(parents=True, exist_ok=True)
+    lines_img = []
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    for k in range(n_views):
+        ang = -0.5 + k / max(n_views - 1, 1)
+        center = np.array([3.0 * np.sin(ang), 0.2 * np.cos(3 * ang), -3.0 * np.cos(ang)])
+        w2c = look_at(center, np.zeros(3))
+        out = rasterize(
+            t(means),
+            t(quats),
+            t(scales),
+            t(opac),
+            t(colors),
+            t(w2c),
+            (fx, fy, cx, cy, width, height),
+        )
+        img = (out.render.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        name = f"view{k:03d}.png"
+        Image.fromarray(img).save(root / "images" / name)
+        q = matrix_to_quat_wxyz(w2c[:3, :3])
+        lines_img.append(f"{k + 1} {_fmt(q)} {_fmt(w2c[:3, 3])} 1 {name}\n\n")
+    (root / "sparse" / "0" / "cameras.txt").write_text(
+        f"1 PINHOLE {width} {height} {fx} {fy} {cx} {cy}\n"
+    )
+    (root / "sparse" / "0" / "images.txt").write_text("".join(lines_img))
+    noisy = means + rng.normal(scale=0.02, size=means.shape)
+    pts = [
+        f"{i + 1} {_fmt(p)} {' '.join(str(int(v * 255)) for v in c)} 0.5\n"
+        for i, (p, c) in enumerate(zip(noisy, colors, strict=True))
+    ]
+    (root / "sparse" / "0" / "points3D.txt").write_text("".join(pts))
+    names = [f"view{k:03d}" for k in range(n_views)]
+    (root / "split_query.txt").write_text("\n".join(names[1::4]) + "\n")
+    (root / "split_mapping.txt").write_text(
+        "\n".join(n for n in names if n not in names[1::4]) + "\n"
+    )
+    return root
