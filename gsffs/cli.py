@@ -135,5 +135,131 @@ def scene_info(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- train / render / eval-nvs ----------------------------------------------------------
+
+
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="scene folder or file")
+    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    p.add_argument(
+        "--out", required=True, help="run folder (created; holds everything the run makes)"
+    )
+    p.add_argument(
+        "--profile", default="cpu", choices=["cpu", "paper"], help="named config (default: cpu)"
+    )
+    p.add_argument("--stage", default="geometry", choices=["geometry"], help="what to train")
+    p.add_argument("--downscale", type=float, default=None, help="working resolution = native / F")
+    p.add_argument("--config", default=None, help="YAML file of config overrides")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field, e.g. --set geometry.iterations=500 (repeatable)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def resolve_train_config(args: argparse.Namespace):
+    """Profile, then the YAML file, then --set, then --downscale: later wins."""
+    from gsffs.configs import apply_overrides, load_yaml_overrides, parse_set_args
+    from gsffs.train.config import profile
+
+    cfg = profile(args.profile)
+    if args.config:
+        cfg = apply_overrides(cfg, load_yaml_overrides(args.config))
+    cfg = apply_overrides(cfg, parse_set_args(args.overrides))
+    if args.downscale is not None:
+        cfg = apply_overrides(cfg, {"image_downscale": args.downscale})
+    return cfg
+
+
+@command("train", "train a scene's Gaussians from posed images (GoF style)", _train_arguments)
+def train(args: argparse.Namespace) -> int:
+    from gsffs.data import load_scene
+    from gsffs.train.trainer import GeometryTrainer, TrainingError
+
+    cfg = resolve_train_config(args)
+    scene = load_scene(args.data, format=args.format, downscale=cfg.image_downscale)
+    trainer = GeometryTrainer(scene, cfg, args.out)
+    try:
+        result = trainer.train(resume=args.resume, progress=not args.quiet)
+    except TrainingError as e:
+        print(f"gsffs train: stopped: {e}", file=sys.stderr)
+        return 1
+    print(
+        f"trained {result['iterations']} iterations in {result['seconds']:.0f} s: "
+        f"{result['gaussians']} Gaussians -> {args.out}/model/"
+    )
+    return 0
+
+
+def _model_data_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
+    p.add_argument("--data", required=True, help="scene folder or file")
+    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    p.add_argument("--split", default="query", help="which split (default: query)")
+    p.add_argument(
+        "--downscale", type=float, default=None, help="working resolution (default: the model's)"
+    )
+
+
+def _load_model_and_scene(args: argparse.Namespace):
+    from gsffs.data import load_scene
+    from gsffs.errors import InputError
+    from gsffs.model.scene_file import load_scene_model
+
+    model = load_scene_model(args.model)
+    downscale = args.downscale
+    if downscale is None:
+        downscale = float(model.meta.get("config", {}).get("image_downscale", 1.0))
+    scene = load_scene(args.data, format=args.format, downscale=downscale)
+    indices = scene.split(args.split)
+    if not indices:
+        raise InputError(f"the scene has no images in split {args.split!r}", args.data)
+    return model, scene, indices
+
+
+def _render_arguments(p: argparse.ArgumentParser) -> None:
+    _model_data_arguments(p)
+    p.add_argument("--out", required=True, help="folder for the PNG renders")
+
+
+@command(
+    "render", "render RGB and depth images of a trained scene at a split's poses", _render_arguments
+)
+def render(args: argparse.Namespace) -> int:
+    from gsffs.train.nvs import render_split
+
+    model, scene, indices = _load_model_and_scene(args)
+    written = render_split(model, scene, indices, args.out)
+    print(f"wrote {len(written)} images for {len(indices)} views to {args.out}")
+    return 0
+
+
+def _eval_nvs_arguments(p: argparse.ArgumentParser) -> None:
+    _model_data_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the full report as JSON")
+
+
+@command(
+    "eval-nvs", "novel-view quality (PSNR, SSIM) of a trained scene on a split", _eval_nvs_arguments
+)
+def eval_nvs(args: argparse.Namespace) -> int:
+    from gsffs.train.nvs import evaluate_nvs
+
+    model, scene, indices = _load_model_and_scene(args)
+    report = evaluate_nvs(model, scene, indices)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for r in report["images"]:
+            print(f"{r['name']:<40} PSNR {r['psnr']:6.2f} dB  SSIM {r['ssim']:.4f}")
+        print(f"{'mean':<40} PSNR {report['mean_psnr']:6.2f} dB  SSIM {report['mean_ssim']:.4f}")
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -57,7 +57,6 @@ class TrainConfig:
     profile: str = "paper"
     total_iterations: int = 50_000
     image_downscale: float = 1.0  # working resolution: native size / this
-    max_image_size: int = 0  # if > 0, the longer side is at most this (after image_downscale)
     seed: int = 0
     checkpoint_interval: int = 1_000
     preview_interval: int = 1_000

@@ -183,7 +183,8 @@ class GeometryTrainer:
                     "name": "appearance",
                 }
             )
-        return torch.optim.Adam(groups, eps=1e-15)
+        # fused: one kernel for all parameters, far less per-tensor overhead on the CPU.
+        return torch.optim.Adam(groups, eps=1e-15, fused=True)
 
     def update_filter(self) -> None:
         views = self.views(1)
