@@ -4,6 +4,7 @@ process never leaves a half-written file where a reader would find it."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -42,4 +43,15 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 
 def write_json_atomic(path: str | Path, data: object) -> None:
-    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+    """Strict JSON: NaN and +-Inf (e.g. the error of a query without an estimate) become null."""
+    write_text_atomic(path, json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
+
+
+def _finite(x: object) -> object:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x

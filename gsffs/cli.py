@@ -261,5 +261,54 @@ def eval_nvs(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- evaluate ------------------------------------------------------------------------------
+
+
+def _evaluate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--poses", required=True, help="estimated poses (hloc format: name qw qx qy qz tx ty tz)"
+    )
+    p.add_argument("--data", required=True, help="scene with the ground-truth poses")
+    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    p.add_argument("--split", default="query", help="which split is evaluated (default: query)")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the full report as JSON")
+    p.add_argument("--plot", default=None, metavar="PNG", help="write cumulative error curves")
+    p.add_argument("--name", default=None, help="method name in the table (default: the file name)")
+
+
+@command(
+    "evaluate",
+    "pose errors, medians and recalls of a pose file (hloc conventions)",
+    _evaluate_arguments,
+)
+def evaluate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gsffs.atomic import write_json_atomic
+    from gsffs.data import load_scene
+    from gsffs.errors import InputError
+    from gsffs.geometry import read_poses
+    from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
+
+    scene = load_scene(args.data, format=args.format)
+    indices = scene.split(args.split)
+    if not indices:
+        raise InputError(f"the scene has no images in split {args.split!r}", args.data)
+    gt = {scene.names[i]: scene.w2c[i] for i in indices}
+    est = read_poses(args.poses)
+    metric = bool(scene.source.get("metric", False))
+    report = evaluate_poses(est, gt, metric, scene.scale_facts()["median_camera_distance"])
+    report["poses"] = str(args.poses)
+    name = args.name or Path(args.poses).stem
+    print(markdown_table({name: report}))
+    if report["num_extra"]:
+        print(f"note: {report['num_extra']} estimates name images outside split {args.split!r}")
+    if args.json:
+        write_json_atomic(args.json, report)
+    if args.plot:
+        plot_cumulative({name: report}, args.plot)
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())

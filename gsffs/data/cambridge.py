@@ -119,6 +119,7 @@ def read_cambridge(
         source={
             "format": "cambridge",
             "path": str(path),
+            "metric": True,
             "intrinsics_from": "focal option" if focal is not None else str(nvm),
         },
         downscale=downscale,

@@ -181,6 +181,7 @@ def read_colmap(
         splits=splits,
         source={
             "format": "colmap",
+            "metric": False,  # SfM models have an arbitrary scale
             "model_format": "text" if ext == "txt" else "binary",
             "path": str(path),
             "model_dir": str(model_dir),

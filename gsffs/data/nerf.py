@@ -120,7 +120,7 @@ def read_nerf(path: str | Path, *, downscale: float = 1.0) -> Scene:
 
     names, image_paths, cams, dists, w2cs, where_list, split_of = [], [], [], [], [], [], []
     masks, depths = [], []
-    depth_scale, applied = 1e-3, None
+    depth_scale, applied, metric = 1e-3, None, False
     for split, jpath in files.items():
         for meta, frame, where in _frames(jpath):
             img = _resolve_image(base, str(frame["file_path"]))
@@ -147,6 +147,8 @@ def read_nerf(path: str | Path, *, downscale: float = 1.0) -> Scene:
             depths.append(base / frame["depth_file_path"] if "depth_file_path" in frame else None)
             depth_scale = float(meta.get("depth_unit_scale_factor", depth_scale))
             applied = meta.get("applied_transform", applied)
+            # Units are metres only where the file says so ("metric": true, or gsffs's room).
+            metric = metric or bool(meta.get("metric", False)) or "gsffs_room" in meta
 
     notes: list[str] = []
     if None in files:
@@ -161,7 +163,12 @@ def read_nerf(path: str | Path, *, downscale: float = 1.0) -> Scene:
         )
     else:
         splits = {s: [i for i, x in enumerate(split_of) if x == s] for s in ("mapping", "query")}
-    source = {"format": "nerf", "path": str(path), "files": [str(p) for p in files.values()]}
+    source = {
+        "format": "nerf",
+        "path": str(path),
+        "files": [str(p) for p in files.values()],
+        "metric": metric,
+    }
     if applied is not None:
         source["applied_transform"] = applied
         notes.append("nerfstudio applied_transform kept in source, not undone")

@@ -208,6 +208,7 @@ def read_sevenscenes(
         source={
             "format": "7scenes",
             "path": str(path),
+            "metric": True,
             "pseudo_gt": pseudo_gt,
             "pgt_path": None if pgt is None else str(pgt),
             "depth": None

@@ -1,0 +1,417 @@
+"""Numba CPU kernels of rasterize-to-pixels (forward and backward); see ``rasterize_pixels``.
+
+Layout ("tile-SIMD", METHOD_NOTES section 5): ``prange`` over tiles; inside a tile the
+Gaussians of its front-to-back list are the outer loop and the tile's pixels the inner,
+branch-free loop (selects instead of branches), so LLVM vectorises it. Per pixel the
+forward pass keeps the final transmittance and the count of list entries up to its last
+blended Gaussian; the backward pass walks back to front from there, recomputing alpha with
+the same inlined helper (:func:`_eval_alpha`) and reconstructing the transmittance by
+division, ``T_before = T_after / (1 - alpha)`` (the CUDA 3DGS design, no per-pair state).
+
+The kernels are dtype-generic: constants come in a ``consts`` array of the input dtype
+(numba float literals are float64 and would silently promote float32 code), and
+:func:`_fexp` is a float32 polynomial exp (numba has no SVML here, so ``math.exp`` does not
+vectorise) and ``math.exp`` in float64 (used by gradcheck).
+
+Gradients are written per intersection entry (each entry belongs to exactly one tile, so
+the parallel tiles never race) into one [M, 6 + C] array, columns
+(mean x, mean y, conic a, b, c, opacity, colours...), then summed per Gaussian id in a
+fixed order (entries grouped by a counting sort), so results do not depend on the thread
+count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange, types
+from numba.extending import overload
+
+# Index of each constant in the ``consts`` array handed to the kernels.
+C_HALF, C_ALPHA_MAX, C_ALPHA_MIN, C_T_MIN, C_ONE, C_ZERO = range(6)
+N_GRAD_FIXED = 6  # per-entry gradient columns before the colours
+
+
+def make_consts(dtype, alpha_min: float, alpha_max: float, t_min: float) -> np.ndarray:
+    """The kernels' constants in ``dtype`` (the same rounding as torch's scalar promotion)."""
+    return np.array([0.5, alpha_max, alpha_min, t_min, 1.0, 0.0], dtype=dtype)
+
+
+def _fexp(x):  # pragma: no cover - replaced by the overload inside jitted code
+    return math.exp(x)
+
+
+@overload(_fexp, inline="always", fastmath=True)
+def _fexp_overload(x):
+    if isinstance(x, types.Float) and x.bitwidth == 32:
+
+        def impl(x):
+            # Cephes expf: exp(x) = 2^k exp(r), |r| <= ln2 / 2, degree-6 polynomial
+            # (relative error ~1e-7). The input is clamped to [-30, 88]: exp(-30) ~ 1e-13
+            # keeps opacity * exp(-sigma) far from denormals (which cost ~100 cycles each)
+            # and still far below the 1/255 alpha cut for any opacity below 1e10.
+            x = min(max(x, np.float32(-30.0)), np.float32(88.0))
+            fk = np.floor(x * np.float32(1.44269504088896341) + np.float32(0.5))
+            r = x - fk * np.float32(0.693359375) - fk * np.float32(-2.12194440e-4)
+            z = r * r
+            y = np.float32(1.9875691500e-4)
+            y = y * r + np.float32(1.3981999507e-3)
+            y = y * r + np.float32(8.3334519073e-3)
+            y = y * r + np.float32(4.1665795894e-2)
+            y = y * r + np.float32(1.6666665459e-1)
+            y = y * r + np.float32(5.0000001201e-1)
+            y = y * z + r + np.float32(1.0)
+            bits = (np.int32(fk) + np.int32(127)) << np.int32(23)
+            return y * np.int32(bits).view(np.float32)
+
+        return impl
+
+    def impl64(x):
+        return math.exp(x)
+
+    return impl64
+
+
+@njit(inline="always", fastmath=True)
+def _eval_alpha(dx, dy, a, b, c, o, half, alpha_max, alpha_min, zero):
+    """(sigma, exp(-sigma), alpha) for one pair; alpha is 0 where the pair is skipped.
+
+    The one place alpha is computed: forward and backward both call it, so their skip
+    decisions (sigma < 0, alpha < 1/255) agree bit for bit.
+    """
+    sigma = half * (a * dx * dx + c * dy * dy) + b * dx * dy
+    g = _fexp(-sigma)
+    alpha = min(alpha_max, o * g)
+    alpha = alpha if (sigma >= zero) & (alpha >= alpha_min) else zero
+    return sigma, g, alpha
+
+
+@njit(inline="always")
+def _row_range(my, ca, cb, cc, op, y0, th):
+    """Conservative rows [r0, r1) of a tile (top row y0, th rows) where alpha can reach 1/255.
+
+    The kernels only use it to skip entries whose range is empty (restricting the pixel
+    loops to the range measured 3x slower: it defeats LLVM's vectorisation there).
+
+    alpha >= 1/255 needs sigma <= t = ln(255 opacity); on the ellipse sigma = t the largest
+    |dy| is sqrt(2 t a / (ac - b^2)). Computed in float64 with a 0.1% opacity slack and a
+    1-pixel margin, so no pixel outside can pass the exact alpha test. Skipped entries still
+    count as tested pairs. Degenerate conics: all rows.
+    """
+    v = 255.0 * 1.001 * float(op)
+    if not v > 1.0:  # also catches NaN
+        return 0, 0
+    a = float(ca)
+    det = a * float(cc) - float(cb) * float(cb)
+    if not (det > 0.0 and a > 0.0):
+        return 0, th
+    ext = math.sqrt(2.0 * math.log(v) * a / det) + 1.0
+    my = float(my) - 0.5 - y0
+    lo = math.floor(my - ext)
+    hi = math.ceil(my + ext) + 1.0
+    if not (lo < th and hi > 0.0):  # also catches NaN
+        return 0, 0
+    return int(max(lo, 0.0)), int(min(hi, float(th)))
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def forward_kernel(
+    means2d,
+    conics,
+    opacities,
+    colors,
+    background,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+    consts,
+    out_render,
+    out_t_final,
+    out_last,
+    out_median,
+    out_tile_pairs,
+):
+    """Front-to-back compositing, one tile per ``prange`` iteration.
+
+    Writes render [H, W, C] (background included), final transmittance [H, W], last
+    [H, W] int32 (number of list entries of the pixel's tile up to and including its last
+    blended Gaussian, 0 if none), median [H, W] int64 and per tile the number of
+    (pixel, Gaussian) pairs tested (each pixel up to and including its terminating entry).
+    """
+    dtype = means2d.dtype
+    half = consts[C_HALF]
+    alpha_max = consts[C_ALPHA_MAX]
+    alpha_min = consts[C_ALPHA_MIN]
+    t_min = consts[C_T_MIN]
+    one = consts[C_ONE]
+    zero = consts[C_ZERO]
+    n_ch = colors.shape[1]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    for t in prange(tiles_x * tiles_y):
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        tw = min(x0 + tile_size, width) - x0
+        th = min(y0 + tile_size, height) - y0
+        n_pix = tw * th
+        start = tile_offsets[t]
+        end = tile_offsets[t + 1]
+
+        px = np.empty(n_pix, dtype)
+        py = np.empty(n_pix, dtype)
+        trans = np.empty(n_pix, dtype)
+        weight = np.empty(n_pix, dtype)
+        active = np.empty(n_pix, dtype)  # 1 until the pixel terminates, then 0
+        last = np.zeros(n_pix, np.int32)
+        median = np.empty(n_pix, np.int32)
+        acc = np.zeros((n_pix, n_ch), dtype)
+        for p in range(n_pix):
+            ly = p // tw
+            px[p] = x0 + p - ly * tw  # int -> dtype on store, then the +0.5 in dtype
+            py[p] = y0 + ly
+            px[p] = px[p] + half
+            py[p] = py[p] + half
+            trans[p] = one
+            active[p] = one
+            median[p] = -1
+
+        n_active = n_pix
+        pairs = 0  # each entry is tested by the pixels still active before it
+        for j in range(start, end):
+            gid = np.int32(flatten_ids[j])
+            mx = means2d[gid, 0]
+            my = means2d[gid, 1]
+            ca = conics[gid, 0]
+            cb = conics[gid, 1]
+            cc = conics[gid, 2]
+            op = opacities[gid]
+            jj = np.int32(j - start + 1)
+            n_term = zero  # a float count: integer reductions of bools stop vectorisation
+            r0, r1 = _row_range(my, ca, cb, cc, op, y0, th)
+            if r1 <= r0:  # no pixel of this tile can reach alpha 1/255
+                pairs += n_active
+                continue
+            for p in range(n_pix):
+                _, _, alpha = _eval_alpha(
+                    px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
+                )
+                t_before = trans[p]
+                t_after = t_before * (one - alpha)
+                ok = (active[p] > zero) & (alpha > zero)
+                term = ok & (t_after <= t_min)
+                blend = ok & (t_after > t_min)
+                weight[p] = t_before * alpha if blend else zero
+                trans[p] = t_after if blend else t_before
+                median[p] = gid if blend & (t_before > half) else median[p]
+                last[p] = jj if blend else last[p]
+                active[p] = zero if term else active[p]
+                n_term += one if term else zero
+            # Sparse over pixels (a Gaussian covers a fraction of its tiles), dense and
+            # contiguous over channels.
+            col = colors[gid]
+            for p in range(n_pix):
+                w = weight[p]
+                if w != zero:
+                    for k in range(n_ch):
+                        acc[p, k] += w * col[k]
+            pairs += n_active
+            n_active -= int(n_term)
+            if n_active == 0:
+                break
+
+        for p in range(n_pix):
+            ly = p // tw
+            y = y0 + ly
+            x = x0 + p - ly * tw
+            tp = trans[p]
+            for k in range(n_ch):
+                out_render[y, x, k] = acc[p, k] + tp * background[k]
+            out_t_final[y, x] = tp
+            out_last[y, x] = last[p]
+            out_median[y, x] = median[p]
+        out_tile_pairs[t] = pairs
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def backward_kernel(
+    means2d,
+    conics,
+    opacities,
+    colors,
+    background,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+    consts,
+    t_final,
+    last_ids,
+    v_render,
+    v_alpha,
+    out_entry_grads,
+):
+    """Back-to-front gradients, one tile per ``prange`` iteration.
+
+    ``out_entry_grads`` [M, 6 + C] (zero-initialised) receives per intersection entry the
+    gradient of its Gaussian summed over the tile's pixels: columns mean x, mean y,
+    conic a, b, c, opacity, then the C colours.
+    """
+    dtype = means2d.dtype
+    half = consts[C_HALF]
+    alpha_max = consts[C_ALPHA_MAX]
+    alpha_min = consts[C_ALPHA_MIN]
+    one = consts[C_ONE]
+    zero = consts[C_ZERO]
+    n_ch = colors.shape[1]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    for t in prange(tiles_x * tiles_y):
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        tw = min(x0 + tile_size, width) - x0
+        th = min(y0 + tile_size, height) - y0
+        n_pix = tw * th
+        start = tile_offsets[t]
+
+        px = np.empty(n_pix, dtype)
+        py = np.empty(n_pix, dtype)
+        trans = np.empty(n_pix, dtype)  # transmittance after the current entry
+        extra = np.empty(n_pix, dtype)  # (dL/dA - bg . dL/drender) * T_final
+        last = np.empty(n_pix, np.int32)
+        dout = np.empty((n_pix, n_ch), dtype)
+        rec = np.zeros((n_pix, n_ch), dtype)  # colour blended behind the current entry
+        dcol = np.empty(n_ch, dtype)
+        dot = np.empty(n_pix, dtype)
+        p_alpha = np.empty(n_pix, dtype)
+        p_tb = np.empty(n_pix, dtype)
+        p_w = np.empty(n_pix, dtype)
+        p_g = np.empty(n_pix, dtype)
+        max_last = 0
+        for p in range(n_pix):
+            ly = p // tw
+            y = y0 + ly
+            x = x0 + p - ly * tw
+            px[p] = x
+            py[p] = y
+            px[p] = px[p] + half
+            py[p] = py[p] + half
+            tf = t_final[y, x]
+            trans[p] = tf
+            last[p] = last_ids[y, x]
+            max_last = max(max_last, last_ids[y, x])
+            bgdot = zero
+            for k in range(n_ch):
+                d = v_render[y, x, k]
+                dout[p, k] = d
+                bgdot += d * background[k]
+            extra[p] = (v_alpha[y, x] - bgdot) * tf
+
+        for jl in range(max_last - 1, -1, -1):
+            j = start + jl
+            gid = flatten_ids[j]
+            mx = means2d[gid, 0]
+            my = means2d[gid, 1]
+            ca = conics[gid, 0]
+            cb = conics[gid, 1]
+            cc = conics[gid, 2]
+            op = opacities[gid]
+            alpha_sum = zero
+            r0, r1 = _row_range(my, ca, cb, cc, op, y0, th)
+            if r1 <= r0:  # no pixel of this tile can reach alpha 1/255
+                continue
+            for p in range(n_pix):
+                _, g, alpha = _eval_alpha(
+                    px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
+                )
+                alpha = alpha if jl < last[p] else zero
+                t_before = trans[p] / (one - alpha)
+                p_alpha[p] = alpha
+                p_tb[p] = t_before
+                p_w[p] = alpha * t_before
+                p_g[p] = g
+                dot[p] = zero
+                alpha_sum += alpha  # a float sum: integer reductions stop vectorisation
+            if alpha_sum == zero:
+                continue
+            col = colors[gid]
+            dcol[:] = zero
+            for p in range(n_pix):
+                alpha = p_alpha[p]
+                if alpha > zero:
+                    w = p_w[p]
+                    dt = zero
+                    for k in range(n_ch):
+                        d = dout[p, k]
+                        r = rec[p, k]
+                        diff = col[k] - r
+                        dt += diff * d
+                        dcol[k] += w * d
+                        rec[p, k] = r + alpha * diff
+                    dot[p] = dt
+            for k in range(n_ch):
+                out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
+            g_mx = zero
+            g_my = zero
+            g_a = zero
+            g_b = zero
+            g_c = zero
+            g_o = zero
+            for p in range(n_pix):
+                alpha = p_alpha[p]
+                one_m = one - alpha
+                g = p_g[p]
+                v = op * g
+                d_alpha = p_tb[p] * dot[p] + extra[p] / one_m
+                d_alpha = d_alpha if (alpha > zero) & (v <= alpha_max) else zero
+                dx = px[p] - mx
+                dy = py[p] - my
+                g_o += d_alpha * g
+                dv = d_alpha * v  # = -dL/dsigma
+                g_mx += dv * (ca * dx + cb * dy)
+                g_my += dv * (cc * dy + cb * dx)
+                g_a -= dv * half * dx * dx
+                g_b -= dv * dx * dy
+                g_c -= dv * half * dy * dy
+                trans[p] = p_tb[p]
+            out_entry_grads[j, 0] = g_mx
+            out_entry_grads[j, 1] = g_my
+            out_entry_grads[j, 2] = g_a
+            out_entry_grads[j, 3] = g_b
+            out_entry_grads[j, 4] = g_c
+            out_entry_grads[j, 5] = g_o
+
+
+@njit(cache=True)
+def group_entries_by_id(flatten_ids, n_gaussians):
+    """Counting sort of the entries by Gaussian id: (offsets [N + 1], entry order [M])."""
+    offsets = np.zeros(n_gaussians + 1, np.int64)
+    for j in range(flatten_ids.shape[0]):
+        offsets[flatten_ids[j] + 1] += 1
+    for g in range(n_gaussians):
+        offsets[g + 1] += offsets[g]
+    pos = offsets[:-1].copy()
+    order = np.empty(flatten_ids.shape[0], np.int64)
+    for j in range(flatten_ids.shape[0]):
+        g = flatten_ids[j]
+        order[pos[g]] = j
+        pos[g] += 1
+    return offsets, order
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def reduce_entries(entry_grads, offsets, order, out):
+    """out[g] += sum of entry_grads over the entries of Gaussian g (fixed order)."""
+    n_cols = entry_grads.shape[1]
+    for g in prange(out.shape[0]):
+        for e in range(offsets[g], offsets[g + 1]):
+            j = order[e]
+            for k in range(n_cols):
+                out[g, k] += entry_grads[j, k]

@@ -1,0 +1,323 @@
+"""Fast CPU rasterize-to-pixels: numba kernels wrapped in a ``torch.autograd.Function``.
+
+:func:`rasterize_to_pixels` has the signature and semantics of
+:func:`gsffs.render.reference.rasterize_to_pixels_reference` (see that module for the exact
+rules: pixel centres, conic, skips, early termination, background, median ids) and is
+differentiable in ``means2d``, ``conics``, ``opacities``, ``colors`` and ``background``.
+float32 is the fast path; float64 works too (gradcheck), with an exact ``exp``.
+
+Work counting: pass ``stats={}`` and it receives
+
+* ``"pairs"``: (pixel, Gaussian) pairs evaluated by the forward pass, each pixel counting
+  every entry of its tile's list it tests, up to and including the entry that terminates
+  it (or the whole list); the figure for a pairs-per-second throughput;
+* ``"pairs_backward"``: pairs walked by the backward pass (per pixel, the entries up to its
+  last blended Gaussian), filled in when backward runs.
+
+The module function :func:`count_pairs` gives the same forward figure without gradients.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from gsffs.render import _numba_kernels as K
+from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
+
+__all__ = ["rasterize_to_pixels", "count_pairs"]
+
+_CONSTS = {
+    np.dtype(np.float32): K.make_consts(np.float32, ALPHA_MIN, ALPHA_MAX, T_MIN),
+    np.dtype(np.float64): K.make_consts(np.float64, ALPHA_MIN, ALPHA_MAX, T_MIN),
+}
+
+
+class _ThreadCount:
+    """Context manager: ``numba.set_num_threads(n)`` for a block, restored after."""
+
+    def __init__(self, n_threads: int | None):
+        self.n_threads = n_threads
+        self.saved: int | None = None
+
+    def __enter__(self):
+        if self.n_threads is not None:
+            self.saved = numba.get_num_threads()
+            numba.set_num_threads(int(self.n_threads))
+        return self
+
+    def __exit__(self, *exc):
+        if self.saved is not None:
+            numba.set_num_threads(self.saved)
+        return False
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return x.detach().contiguous().numpy()
+
+
+def _forward_numpy(
+    means2d,
+    conics,
+    opacities,
+    colors,
+    background,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+):
+    """Run the forward kernel on numpy arrays; returns numpy outputs and the pair count."""
+    dtype = colors.dtype
+    n_ch = colors.shape[1]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    render = np.empty((height, width, n_ch), dtype)
+    t_final = np.empty((height, width), dtype)
+    last = np.empty((height, width), np.int32)
+    median = np.empty((height, width), np.int64)
+    tile_pairs = np.zeros(tiles_x * tiles_y, np.int64)
+    if height > 0 and width > 0:
+        K.forward_kernel(
+            means2d,
+            conics,
+            opacities,
+            colors,
+            background,
+            tile_offsets,
+            flatten_ids,
+            width,
+            height,
+            tile_size,
+            _CONSTS[dtype],
+            render,
+            t_final,
+            last,
+            median,
+            tile_pairs,
+        )
+    return render, t_final, last, median, int(tile_pairs.sum())
+
+
+def _prepare(
+    means2d,
+    conics,
+    opacities,
+    colors,
+    background,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+):
+    """Validate shapes and convert to the contiguous numpy arrays the kernels take."""
+    dtype = colors.dtype
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"colors must be float32 or float64, got {dtype}")
+    n = means2d.shape[0]
+    n_ch = colors.shape[1]
+    if means2d.shape != (n, 2) or conics.shape != (n, 3) or opacities.shape != (n,):
+        raise ValueError(
+            "expected means2d [N, 2], conics [N, 3], opacities [N], got "
+            f"{tuple(means2d.shape)}, {tuple(conics.shape)}, {tuple(opacities.shape)}"
+        )
+    if colors.shape[0] != n:
+        raise ValueError(f"colors has {colors.shape[0]} rows for {n} Gaussians")
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    if tile_offsets.shape != (tiles_x * tiles_y + 1,):
+        raise ValueError(
+            f"tile_offsets must have {tiles_x * tiles_y + 1} entries for a {width}x{height} "
+            f"image in tiles of {tile_size}, got {tuple(tile_offsets.shape)}"
+        )
+    arrays = [_np(x) for x in (means2d, conics, opacities, colors)]
+    bg = np.zeros(n_ch, arrays[0].dtype) if background is None else _np(background)
+    offs = np.ascontiguousarray(_np(tile_offsets), dtype=np.int64)
+    ids = np.ascontiguousarray(_np(flatten_ids), dtype=np.int32)
+    return (*arrays, bg, offs, ids)
+
+
+class _RasterizeToPixels(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx,
+        means2d,
+        conics,
+        opacities,
+        colors,
+        background,
+        tile_offsets,
+        flatten_ids,
+        width,
+        height,
+        tile_size,
+        n_threads,
+        stats,
+    ):
+        arrays = _prepare(
+            means2d,
+            conics,
+            opacities,
+            colors,
+            background,
+            tile_offsets,
+            flatten_ids,
+            width,
+            height,
+            tile_size,
+        )
+        with _ThreadCount(n_threads):
+            render, t_final, last, median, pairs = _forward_numpy(*arrays, width, height, tile_size)
+        if stats is not None:
+            stats["pairs"] = pairs
+        t_final_t = torch.from_numpy(t_final)
+        ctx.arrays = arrays
+        ctx.geometry = (width, height, tile_size, n_threads)
+        ctx.stats = stats
+        ctx.has_background = background is not None
+        ctx.save_for_backward(t_final_t, torch.from_numpy(last))
+        median_t = torch.from_numpy(median)
+        ctx.mark_non_differentiable(median_t)
+        return torch.from_numpy(render), 1 - t_final_t, median_t
+
+    @staticmethod
+    def backward(ctx, v_render, v_alpha, _v_median):
+        t_final_t, last_t = ctx.saved_tensors
+        means2d, conics, opacities, colors, bg, offs, ids = ctx.arrays
+        width, height, tile_size, n_threads = ctx.geometry
+        dtype = colors.dtype
+        n, n_ch = colors.shape
+        if v_render is None:
+            v_render = torch.zeros((height, width, n_ch), dtype=t_final_t.dtype)
+        if v_alpha is None:
+            v_alpha = torch.zeros((height, width), dtype=t_final_t.dtype)
+        v_render_np = _np(v_render.to(t_final_t.dtype))
+        v_alpha_np = _np(v_alpha.to(t_final_t.dtype))
+        grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
+        with _ThreadCount(n_threads):
+            if ids.shape[0] > 0 and height > 0 and width > 0:
+                entry_grads = np.zeros((ids.shape[0], K.N_GRAD_FIXED + n_ch), dtype)
+                K.backward_kernel(
+                    means2d,
+                    conics,
+                    opacities,
+                    colors,
+                    bg,
+                    offs,
+                    ids,
+                    width,
+                    height,
+                    tile_size,
+                    _CONSTS[dtype],
+                    t_final_t.numpy(),
+                    last_t.numpy(),
+                    v_render_np,
+                    v_alpha_np,
+                    entry_grads,
+                )
+                offsets, order = K.group_entries_by_id(ids, n)
+                K.reduce_entries(entry_grads, offsets, order, grads)
+        if ctx.stats is not None:
+            ctx.stats["pairs_backward"] = int(last_t.sum())
+        g = torch.from_numpy(grads)
+        v_bg = None
+        if ctx.has_background and ctx.needs_input_grad[4]:
+            v_bg = (t_final_t[..., None] * v_render).sum((0, 1))
+        return (
+            g[:, 0:2],
+            g[:, 2:5],
+            g[:, 5],
+            g[:, K.N_GRAD_FIXED :],
+            v_bg,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
+
+
+def rasterize_to_pixels(
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    tile_offsets: Tensor,
+    flatten_ids: Tensor,
+    width: int,
+    height: int,
+    tile_size: int = 16,
+    background: Tensor | None = None,
+    n_threads: int | None = None,
+    stats: dict | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Blend [N, C] ``colors`` into an [H, W, C] map with the numba CPU kernels.
+
+    Same arguments, semantics and outputs as ``rasterize_to_pixels_reference``: returns
+    (render [H, W, C], alpha [H, W], median_ids [H, W] int64). ``tile_offsets``
+    [n_tiles + 1] (int32/int64) and ``flatten_ids`` [M] (int32/int64) list each tile's
+    Gaussians front to back, tiles row-major. The float inputs are cast to ``colors``'
+    dtype (float32 fast path, or float64). Differentiable in means2d, conics, opacities,
+    colors and background (dL/dbg = sum over pixels of T_final * dL/drender).
+
+    ``n_threads`` sets numba's thread count for this call (forward and backward),
+    restored afterwards; ``None`` keeps the current one. ``stats``, when a dict, receives
+    ``"pairs"`` (pairs evaluated in forward) and, after backward, ``"pairs_backward"``;
+    see the module docstring.
+    """
+    dtype = colors.dtype
+    means2d, conics, opacities = (x.to(dtype) for x in (means2d, conics, opacities))
+    if background is not None:
+        background = background.to(dtype)
+    return _RasterizeToPixels.apply(
+        means2d,
+        conics,
+        opacities,
+        colors,
+        background,
+        tile_offsets,
+        flatten_ids,
+        int(width),
+        int(height),
+        int(tile_size),
+        n_threads,
+        stats,
+    )
+
+
+def count_pairs(
+    means2d,
+    conics,
+    opacities,
+    tile_offsets,
+    flatten_ids,
+    width: int,
+    height: int,
+    tile_size: int = 16,
+    n_threads: int | None = None,
+) -> int:
+    """(pixel, Gaussian) pairs the forward pass evaluates for this input (see module doc)."""
+    colors = torch.zeros((means2d.shape[0], 1), dtype=means2d.dtype)
+    if colors.dtype not in (torch.float32, torch.float64):
+        colors = colors.float()
+    means2d, conics, opacities = (x.to(colors.dtype) for x in (means2d, conics, opacities))
+    arrays = _prepare(
+        means2d,
+        conics,
+        opacities,
+        colors,
+        None,
+        tile_offsets,
+        flatten_ids,
+        width,
+        height,
+        tile_size,
+    )
+    with _ThreadCount(n_threads):
+        return _forward_numpy(*arrays, width, height, tile_size)[-1]
