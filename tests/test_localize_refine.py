@@ -1,0 +1,94 @@
+"""Pose refinement through the rasterizer on a small trained scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from synthetic import make_scene
+
+from gsffs.configs import apply_overrides
+from gsffs.data import load_scene
+from gsffs.geometry import rotation_error_deg, se3_exp, translation_error
+from gsffs.localize.objectives import photometric_objective
+from gsffs.localize.refine import Level, refine_pose, scene_bounds
+from gsffs.model.scene_file import load_scene_model
+from gsffs.train.config import profile
+from gsffs.train.trainer import GeometryTrainer
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("refine")
+    data = make_scene(root / "data", n_views=12)
+    cfg = apply_overrides(
+        profile("cpu"),
+        {
+            "geometry.iterations": 200,
+            "total_iterations": 200,
+            "geometry.downscale_until": 20,
+            "geometry.densify_from": 30,
+            "geometry.densify_interval": 30,
+            "geometry.densify_interval_late": 30,
+            "geometry.densify_until": 150,
+            "geometry.render_mode": "ewa",
+            "preview_interval": 0,
+            "checkpoint_interval": 1000,
+        },
+    )
+    scene = load_scene(data)
+    GeometryTrainer(scene, cfg, root / "run").train(progress=False)
+    return scene, load_scene_model(root / "run")
+
+
+def _perturb(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.ndarray:
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.randn(3, generator=g, dtype=torch.float64)
+    direction = torch.randn(3, generator=g, dtype=torch.float64)
+    xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
+    return se3_exp(xi).numpy() @ w2c
+
+
+def test_photometric_refinement_reduces_pose_error(trained):
+    scene, model = trained
+    dist = scene.scale_facts()["median_camera_distance"]
+    bounds = scene_bounds(scene.centers[scene.split("mapping")])
+    for k, i in enumerate(scene.split("query")):
+        gt = scene.w2c[i]
+        init = _perturb(gt, deg=3.0, shift=0.05 * dist, seed=k)
+        image = torch.from_numpy(scene.load_image(i))
+        centre = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
+        obj = photometric_objective(model, image, scene.cameras[i], centre)
+        res = refine_pose(init, [Level("rgb", obj, 150, 0.5)], dist, bounds)
+        r0, r1 = rotation_error_deg(init, gt), rotation_error_deg(res.w2c, gt)
+        t0, t1 = translation_error(init, gt), translation_error(res.w2c, gt)
+        assert r1 < r0 / 3 and t1 < t0 / 3, (k, r0, r1, t0, t1, res.status)
+        assert res.final_loss < res.initial_loss
+        assert res.levels[0]["ms_per_step"] > 0
+
+
+def test_non_finite_loss_is_reported_and_the_start_kept(trained):
+    scene, _ = trained
+    i = scene.split("query")[0]
+
+    def broken(w2c: torch.Tensor) -> torch.Tensor:
+        return w2c.sum() * float("nan")
+
+    res = refine_pose(scene.w2c[i], [Level("x", broken, 10, 0.1)], 1.0)
+    assert res.status.startswith("diverged")
+    assert np.allclose(res.w2c, scene.w2c[i], atol=1e-6)
+
+
+def test_leaving_the_scene_stops_the_level(trained):
+    scene, _ = trained
+    i = scene.split("query")[0]
+
+    def push_away(w2c: torch.Tensor) -> torch.Tensor:
+        return -w2c[:3, 3].norm()  # rewards moving the camera away without bound
+
+    tiny = (scene.centers.min(0) - 0.01, scene.centers.max(0) + 0.01)
+    res = refine_pose(scene.w2c[i], [Level("x", push_away, 500, 5.0)], 1.0, tiny)
+    assert res.status == "diverged: camera left the scene bounds"
+    assert res.levels[0]["steps"] < 500
