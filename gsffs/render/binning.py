@@ -1,0 +1,91 @@
+"""Tile binning: which 16x16 tiles each projected Gaussian touches, sorted by (tile, depth).
+
+A Gaussian covers the tiles of its 3-sigma square box (centre +- radius), as gsplat's
+``isect_tiles``: tiles [floor((m - r) / T), ceil((m + r) / T)) in x and y, clamped to the
+image. The sort is a counting sort in numba (two O(N + M) passes after one O(N log N)
+argsort of the depths): numpy's lexsort on (tile, depth) cost as much as the forward pass at
+30k Gaussians (METHOD_NOTES 5).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+
+@numba.njit(cache=True, nogil=True)
+def _tile_rects(means2d, radii, order, tile_size, tiles_x, tiles_y):  # pragma: no cover (jit)
+    n = order.shape[0]
+    rect = np.empty((n, 4), dtype=np.int32)  # x0, x1, y0, y1 (half-open)
+    for k in range(n):
+        g = order[k]
+        r = np.float64(radii[g])
+        mx = np.float64(means2d[g, 0])
+        my = np.float64(means2d[g, 1])
+        x0 = int(np.floor((mx - r) / tile_size))
+        x1 = int(np.ceil((mx + r) / tile_size))
+        y0 = int(np.floor((my - r) / tile_size))
+        y1 = int(np.ceil((my + r) / tile_size))
+        rect[k, 0] = min(max(x0, 0), tiles_x)
+        rect[k, 1] = min(max(x1, 0), tiles_x)
+        rect[k, 2] = min(max(y0, 0), tiles_y)
+        rect[k, 3] = min(max(y1, 0), tiles_y)
+    return rect
+
+
+@numba.njit(cache=True, nogil=True)
+def _counting_sort(order, rect, tiles_x, n_tiles):  # pragma: no cover (jit)
+    n = order.shape[0]
+    counts = np.zeros(n_tiles + 1, dtype=np.int64)
+    for k in range(n):
+        for ty in range(rect[k, 2], rect[k, 3]):
+            for tx in range(rect[k, 0], rect[k, 1]):
+                counts[ty * tiles_x + tx + 1] += 1
+    for t in range(n_tiles):
+        counts[t + 1] += counts[t]
+    offsets = counts.copy()
+    cursor = counts[:-1].copy()
+    flat = np.empty(offsets[n_tiles], dtype=np.int32)
+    # Visiting the Gaussians front to back keeps every tile's list depth-sorted (stable).
+    for k in range(n):
+        g = order[k]
+        for ty in range(rect[k, 2], rect[k, 3]):
+            for tx in range(rect[k, 0], rect[k, 1]):
+                t = ty * tiles_x + tx
+                flat[cursor[t]] = g
+                cursor[t] += 1
+    return offsets, flat
+
+
+def tile_grid(width: int, height: int, tile_size: int = 16) -> tuple[int, int]:
+    """(tiles_x, tiles_y) covering a width x height image."""
+    return (width + tile_size - 1) // tile_size, (height + tile_size - 1) // tile_size
+
+
+def bin_gaussians(
+    means2d: torch.Tensor,
+    radii: torch.Tensor,
+    depths: torch.Tensor,
+    width: int,
+    height: int,
+    tile_size: int = 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sort the (tile, Gaussian) intersections by tile, then depth (front to back).
+
+    Gaussians with radius 0 are skipped. Returns ``tile_offsets`` [n_tiles + 1] int64 and
+    ``flatten_ids`` [M] int32 (CPU tensors), the layout ``rasterize_to_pixels`` reads.
+    Depth ties keep index order, so the result is deterministic.
+    """
+    tiles_x, tiles_y = tile_grid(width, height, tile_size)
+    n_tiles = tiles_x * tiles_y
+    radii_np = radii.detach().cpu().numpy()
+    vis = np.flatnonzero(radii_np > 0)
+    if vis.size == 0:
+        return torch.zeros(n_tiles + 1, dtype=torch.int64), torch.zeros(0, dtype=torch.int32)
+    depth_np = depths.detach().cpu().numpy()
+    order = vis[np.argsort(depth_np[vis], kind="stable")].astype(np.int64)
+    means_np = np.ascontiguousarray(means2d.detach().cpu().numpy())
+    rect = _tile_rects(means_np, radii_np, order, tile_size, tiles_x, tiles_y)
+    offsets, flat = _counting_sort(order, rect, tiles_x, n_tiles)
+    return torch.from_numpy(offsets), torch.from_numpy(flat)

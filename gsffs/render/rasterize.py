@@ -1,0 +1,408 @@
+"""The one public rasterizer: 3D Gaussians + per-Gaussian channels -> maps, differentiable.
+
+Pipeline (METHOD_NOTES 5, as gsplat): projection in plain torch (autograd carries gradients
+to the Gaussians and to the pose), tile binning, then rasterize-to-pixels by a backend:
+
+* ``"numba"``: the CPU kernels (``gsffs.render.rasterize_pixels``), the CPU default;
+* ``"reference"``: the pure-torch reference (slow, obviously right; for tests);
+* ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``gsffs.render.gsplat_backend``);
+* ``"auto"``: gsplat for CUDA tensors, numba otherwise.
+
+Expected depth is blended in the same pass as one extra channel (camera z).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from gsffs.errors import InputError
+from gsffs.geometry.camera import PinholeCamera
+from gsffs.geometry.se3 import se3_exp
+from gsffs.render.binning import bin_gaussians
+from gsffs.render.projection import project_gaussians
+from gsffs.render.rasterize_pixels import rasterize_to_pixels
+from gsffs.render.reference import rasterize_to_pixels_reference
+
+BACKENDS = ("auto", "numba", "reference", "gsplat")
+TILE_SIZE = 16
+
+
+@dataclass
+class RenderOutput:
+    """What ``rasterize`` returns. Per-pixel maps are [H, W(, C)]; per-Gaussian ones [N]."""
+
+    render: torch.Tensor  # [H, W, C] blended channels (+ background)
+    alpha: torch.Tensor  # [H, W] accumulated opacity, 1 - final transmittance
+    depth: torch.Tensor  # [H, W] expected depth sum(w z) / alpha; 0 where alpha == 0
+    median_depth: torch.Tensor | None  # [H, W] z of the median contributor; None for gsplat
+    means2d: torch.Tensor  # [N, 2] projected centres; .grad = view-space gradient
+    radii: torch.Tensor  # [N] int32 3-sigma radius in pixels, 0 = culled
+    visible: torch.Tensor  # [N] bool, radii > 0
+    depths: torch.Tensor  # [N] camera-frame z
+    conics: torch.Tensor  # [N, 3] inverse 2D covariance
+    opacities: torch.Tensor  # [N] effective opacity (after 3D filter / antialiasing)
+    median_ids: torch.Tensor | None  # [H, W] int64 median contributor, -1 where none
+    n_pairs: int | None  # (pixel, Gaussian) pairs the forward kernel evaluated
+    n_intersections: int  # (tile, Gaussian) entries after binning
+    width: int
+    height: int
+    backend: str  # the backend that ran
+    extras: dict = field(default_factory=dict)  # backend-specific (gsplat's meta)
+
+    def means2d_grad(self) -> torch.Tensor | None:
+        """dL/d means2d after backward (the densification statistic), whatever the backend."""
+        if "means2d_batched" in self.extras:  # gsplat: [1, N, 2], the tensor its graph used
+            grad = self.extras["means2d_batched"].grad
+            return None if grad is None else grad[0]
+        return self.means2d.grad
+
+
+def _intrinsics(
+    camera: PinholeCamera | Sequence[float],
+) -> tuple[float, float, float, float, int, int]:
+    if isinstance(camera, PinholeCamera):
+        vals = (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+    else:
+        try:
+            vals = tuple(camera)
+        except TypeError:
+            raise InputError(
+                f"camera: expected a PinholeCamera or (fx, fy, cx, cy, width, height), got "
+                f"{type(camera).__name__}"
+            ) from None
+        if len(vals) != 6:
+            raise InputError(
+                f"camera: expected (fx, fy, cx, cy, width, height), got {len(vals)} values"
+            )
+    fx, fy, cx, cy, width, height = vals
+    try:
+        fx, fy, cx, cy = (float(v) for v in (fx, fy, cx, cy))
+    except (TypeError, ValueError):
+        raise InputError(f"camera: intrinsics must be numbers, got {vals}") from None
+    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
+        raise InputError(f"camera: fx, fy must be finite and > 0 and cx, cy finite, got {vals[:4]}")
+    if int(width) != width or int(height) != height or int(width) <= 0 or int(height) <= 0:
+        raise InputError(
+            f"camera: width and height must be positive integers, got {width}x{height}"
+        )
+    return fx, fy, cx, cy, int(width), int(height)
+
+
+def _check_tensor(name: str, x: object, shape: tuple, dtype: torch.dtype | None, device) -> None:
+    """Type, dtype, device and shape of one input (``None`` in shape = any size)."""
+    if not isinstance(x, torch.Tensor):
+        raise InputError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise InputError(f"{name}: expected a floating-point tensor, got {x.dtype}")
+    if dtype is not None and x.dtype != dtype:
+        raise InputError(f"{name}: dtype {x.dtype} differs from means' {dtype}")
+    if device is not None and x.device != device:
+        raise InputError(f"{name}: device {x.device} differs from means' {device}")
+    if x.dim() != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, x.shape, strict=True)
+    ):
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise InputError(f"{name}: expected shape {want}, got {list(x.shape)}")
+
+
+def _min_max(x: torch.Tensor) -> torch.Tensor:
+    """[min, max] of x ([1, 1] for an empty tensor, which passes every check)."""
+    if x.numel() == 0:
+        return torch.ones(2, dtype=x.dtype, device=x.device)
+    return torch.stack(torch.aminmax(x))
+
+
+def _validate(means, quats, scales, opacities, channels, viewmat, background, filter_3d) -> None:
+    """Raise InputError naming the first bad argument. One host sync for all value checks."""
+    _check_tensor("means", means, (None, 3), None, None)
+    n, dtype, device = means.shape[0], means.dtype, means.device
+    _check_tensor("quats", quats, (n, 4), dtype, device)
+    _check_tensor("scales", scales, (n, 3), dtype, device)
+    _check_tensor("opacities", opacities, (n,), dtype, device)
+    _check_tensor("channels", channels, (n, None), dtype, device)
+    _check_tensor("viewmat", viewmat, (4, 4), dtype, device)
+    if background is not None:
+        _check_tensor("background", background, (channels.shape[1],), dtype, device)
+    if filter_3d is not None:
+        _check_tensor("filter_3d", filter_3d, (n,), dtype, device)
+    with torch.no_grad():
+        rot = viewmat[:3, :3]
+        eye = torch.eye(3, dtype=dtype, device=device)
+        tol = 1e-3 if dtype in (torch.float32, torch.float16, torch.bfloat16) else 1e-6
+        # One min/max pass per tensor (NaN propagates into both) instead of isfinite, which
+        # costs several passes and allocations: ~1 ms instead of ~15 ms at 30k x 50 channels.
+        lo_hi = {name: _min_max(x) for name, x in (("means", means), ("quats", quats),
+                 ("scales", scales), ("opacities", opacities), ("channels", channels),
+                 ("viewmat", viewmat), ("background", background), ("filter_3d", filter_3d))
+                 if x is not None}  # fmt: skip
+        checks = {
+            f"{name}: contains NaN or Inf": torch.isfinite(v).all() for name, v in lo_hi.items()
+        }
+        qnorm = torch.linalg.vector_norm(quats, dim=-1)
+        checks["quats: a quaternion has zero norm"] = _min_max(qnorm)[0] > 0
+        checks["scales: must be > 0 (linear, not log)"] = lo_hi["scales"][0] > 0
+        checks["opacities: must lie in [0, 1]"] = (lo_hi["opacities"][0] >= 0) & (
+            lo_hi["opacities"][1] <= 1
+        )
+        if filter_3d is not None:
+            checks["filter_3d: must be >= 0"] = lo_hi["filter_3d"][0] >= 0
+        checks["viewmat: last row must be [0, 0, 0, 1]"] = (
+            viewmat[3] == torch.tensor([0, 0, 0, 1], dtype=dtype, device=device)
+        ).all()
+        ortho = (rot.T @ rot - eye).abs().max()
+        checks["viewmat: the 3x3 block is not a rotation (R^T R != I or det <= 0)"] = (
+            ortho <= tol
+        ) & (torch.linalg.det(rot) > 0)
+        ok = torch.stack(list(checks.values())).tolist()  # the single sync
+    for (problem, _), good in zip(checks.items(), ok, strict=True):
+        if not good:
+            if problem.startswith("viewmat: the 3x3"):
+                problem += (
+                    f" (|R^T R - I| = {float(ortho):.2e}, det = {float(torch.linalg.det(rot)):.6f})"
+                )
+            raise InputError(problem)
+
+
+def _pixels(
+    backend: str,
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    tile_offsets: torch.Tensor,
+    flatten_ids: torch.Tensor,
+    width: int,
+    height: int,
+    background: torch.Tensor | None,
+    n_threads: int | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int | None]:
+    """The single switch between rasterize-to-pixels stages -> (render, alpha, median, pairs)."""
+    if backend == "numba":
+        stats: dict = {}
+        render, alpha, median_ids = rasterize_to_pixels(
+            means2d,
+            conics,
+            opacities,
+            colors,
+            tile_offsets,
+            flatten_ids,
+            width,
+            height,
+            TILE_SIZE,
+            background,
+            n_threads=n_threads,
+            stats=stats,
+        )
+        return render, alpha, median_ids, int(stats["pairs"])
+    render, alpha, median_ids = rasterize_to_pixels_reference(
+        means2d,
+        conics,
+        opacities,
+        colors,
+        tile_offsets,
+        flatten_ids,
+        width,
+        height,
+        TILE_SIZE,
+        background,
+    )
+    return render, alpha, median_ids, None
+
+
+def rasterize(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    channels: torch.Tensor,
+    viewmat: torch.Tensor | np.ndarray,
+    camera: PinholeCamera | Sequence[float],
+    background: torch.Tensor | None = None,
+    near: float = 0.01,
+    far: float = 1e10,
+    filter_3d: torch.Tensor | None = None,
+    antialiased: bool = False,
+    backend: str = "auto",
+    n_threads: int | None = None,
+) -> RenderOutput:
+    """Render N Gaussians' [N, C] ``channels`` from a world-to-camera ``viewmat`` [4, 4].
+
+    means [N, 3], quats [N, 4] (w, x, y, z; normalised here), scales [N, 3] (linear, > 0),
+    opacities [N] in [0, 1], channels [N, C] (any C), background [C] or None (zeros);
+    ``camera`` a PinholeCamera or (fx, fy, cx, cy, width, height) with the real principal
+    point. ``filter_3d`` [N]: Mip-Splatting 3D filter size per Gaussian (world units).
+    ``antialiased``: gsplat's antialiased mode (opacity compensation of the 0.3 px dilation).
+    Differentiable in every tensor input, the pose included; a numpy ``viewmat`` is converted
+    to a constant tensor. Bad input raises ``gsffs.errors.InputError`` naming the argument.
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    fx, fy, cx, cy, width, height = _intrinsics(camera)
+    if isinstance(viewmat, np.ndarray) and isinstance(means, torch.Tensor):
+        viewmat = torch.as_tensor(viewmat, dtype=means.dtype, device=means.device)
+    _validate(means, quats, scales, opacities, channels, viewmat, background, filter_3d)
+    if not (0 < near < far):
+        raise InputError(f"near/far: need 0 < near < far, got near={near}, far={far}")
+    if backend == "auto":
+        backend = "gsplat" if means.is_cuda else "numba"
+    if backend == "gsplat":
+        from gsffs.render.gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(
+            means,
+            quats,
+            scales,
+            opacities,
+            channels,
+            viewmat,
+            (fx, fy, cx, cy, width, height),
+            background=background,
+            near=near,
+            far=far,
+            filter_3d=filter_3d,
+            antialiased=antialiased,
+        )
+    if means.device.type != "cpu":
+        raise InputError(f"backend {backend!r} runs on the CPU; tensors are on {means.device}")
+
+    proj = project_gaussians(
+        means,
+        quats,
+        scales,
+        opacities,
+        viewmat,
+        fx,
+        fy,
+        cx,
+        cy,
+        width,
+        height,
+        near=near,
+        far=far,
+        filter_3d=filter_3d,
+        antialiased=antialiased,
+    )
+    if proj.means2d.requires_grad:
+        proj.means2d.retain_grad()  # densification reads the view-space gradient
+    tile_offsets, flatten_ids = bin_gaussians(
+        proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE
+    )
+    n_ch = channels.shape[1]
+    # Camera z as one extra channel gives the expected depth in the same pass.
+    colors = torch.cat([channels, proj.depths[:, None]], 1)
+    bg = None
+    if background is not None:
+        bg = torch.cat([background, background.new_zeros(1)])
+
+    if flatten_ids.numel() == 0:
+        # Nothing on screen: the background, alpha 0. The zero term keeps the graph connected,
+        # so that loss.backward() works (and gives zero gradients) as for any other view.
+        zero = 0.0 * (proj.means2d.sum() + proj.opacities.sum() + colors.sum())
+        render = colors.new_zeros(height, width, n_ch + 1) + zero
+        if bg is not None:
+            render = render + bg
+        alpha = colors.new_zeros(height, width) + zero
+        median_ids = torch.full((height, width), -1, dtype=torch.int64)
+        n_pairs = 0
+    else:
+        render, alpha, median_ids, n_pairs = _pixels(
+            backend,
+            proj.means2d,
+            proj.conics,
+            proj.opacities,
+            colors,
+            tile_offsets,
+            flatten_ids,
+            width,
+            height,
+            bg,
+            n_threads,
+        )
+    has = alpha > 0
+    depth = torch.where(has, render[..., n_ch] / torch.where(has, alpha, 1.0), 0.0)
+    if flatten_ids.numel() == 0:
+        median_depth = depth.new_zeros(height, width)
+    else:
+        found = median_ids >= 0
+        median_depth = torch.where(found, proj.depths[median_ids.clamp(min=0)], 0.0)
+    return RenderOutput(
+        render=render[..., :n_ch],
+        alpha=alpha,
+        depth=depth,
+        median_depth=median_depth,
+        means2d=proj.means2d,
+        radii=proj.radii,
+        visible=proj.radii > 0,
+        depths=proj.depths,
+        conics=proj.conics,
+        opacities=proj.opacities,
+        median_ids=median_ids,
+        n_pairs=n_pairs,
+        n_intersections=int(flatten_ids.numel()),
+        width=width,
+        height=height,
+        backend=backend,
+    )
+
+
+def twist_to_matrix(xi: torch.Tensor, translation_scale: float = 1.0) -> torch.Tensor:
+    """exp of the twist (translation_scale * rho, theta) -> [4, 4]."""
+    scale = xi.new_tensor([translation_scale] * 3 + [1.0] * 3)
+    return se3_exp(xi * scale)
+
+
+def render_at_twist(
+    xi: torch.Tensor,
+    viewmat: torch.Tensor,
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    channels: torch.Tensor,
+    camera: PinholeCamera | Sequence[float],
+    translation_scale: float = 1.0,
+    **kwargs,
+) -> RenderOutput:
+    """Render at exp(xi) @ viewmat (left update on world-to-camera, xi = (rho, theta)).
+
+    ``translation_scale`` multiplies rho (e.g. the scene depth), so that one learning rate fits
+    rotation and translation (METHOD_NOTES 3). ``kwargs`` go to ``rasterize``.
+    """
+    if not isinstance(xi, torch.Tensor) or xi.shape != (6,):
+        raise InputError(f"xi: expected a [6] tensor (rho, theta), got {getattr(xi, 'shape', xi)}")
+    pose = twist_to_matrix(xi, translation_scale) @ viewmat
+    return rasterize(means, quats, scales, opacities, channels, pose, camera, **kwargs)
+
+
+class PoseParameter(nn.Module):
+    """A world-to-camera pose refined by a twist: ``matrix()`` = exp(xi) @ base.
+
+    After each optimiser step call ``commit()``: it folds xi into ``base`` and zeros xi
+    (MonoGS / pixloc convention), so xi always stays small.
+    """
+
+    def __init__(self, viewmat: torch.Tensor, translation_scale: float = 1.0):
+        super().__init__()
+        self.register_buffer("base", viewmat.detach().clone())
+        self.xi = nn.Parameter(torch.zeros(6, dtype=viewmat.dtype, device=viewmat.device))
+        self.translation_scale = float(translation_scale)
+
+    def matrix(self) -> torch.Tensor:
+        """Current pose exp(xi) @ base (differentiable in xi)."""
+        return twist_to_matrix(self.xi, self.translation_scale) @ self.base
+
+    forward = matrix
+
+    @torch.no_grad()
+    def commit(self) -> None:
+        """base <- exp(xi) @ base, xi <- 0; re-orthonormalise the rotation against drift."""
+        pose = self.matrix()
+        u, _, vh = torch.linalg.svd(pose[:3, :3])
+        pose[:3, :3] = u @ vh
+        self.base.copy_(pose)
+        self.xi.zero_()
