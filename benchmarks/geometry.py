@@ -36,7 +36,7 @@ def run_one(data: str, downscale: float, mode: str, out: str, overrides: list[st
     from gsffs.model.scene_file import load_scene_model
     from gsffs.train.config import profile
     from gsffs.train.nvs import evaluate_nvs
-    from gsffs.train.trainer import GeometryTrainer
+    from gsffs.train.trainer import Trainer
 
     cfg = profile("cpu")
     sets = {"image_downscale": downscale, "geometry.render_mode": mode}
@@ -45,7 +45,7 @@ def run_one(data: str, downscale: float, mode: str, out: str, overrides: list[st
     cfg = apply_overrides(cfg, {**sets, **parse_set_args(overrides)})
     scene = load_scene(data, downscale=downscale)
     t0 = time.perf_counter()
-    result = GeometryTrainer(scene, cfg, out).train(progress=True)
+    result = Trainer(scene, cfg, out).train(progress=True)
     train_s = time.perf_counter() - t0
     model = load_scene_model(out)
     nvs = evaluate_nvs(model, scene, scene.split("query") or scene.split("mapping"))

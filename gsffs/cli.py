@@ -179,11 +179,11 @@ def resolve_train_config(args: argparse.Namespace):
 @command("train", "train a scene's Gaussians from posed images (GoF style)", _train_arguments)
 def train(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
-    from gsffs.train.trainer import GeometryTrainer, TrainingError
+    from gsffs.train.trainer import Trainer, TrainingError
 
     cfg = resolve_train_config(args)
     scene = load_scene(args.data, format=args.format, downscale=cfg.image_downscale)
-    trainer = GeometryTrainer(scene, cfg, args.out)
+    trainer = Trainer(scene, cfg, args.out)
     try:
         result = trainer.train(resume=args.resume, progress=not args.quiet)
     except TrainingError as e:

@@ -16,7 +16,7 @@ from gsffs.localize.objectives import photometric_objective
 from gsffs.localize.refine import Level, refine_pose, scene_bounds
 from gsffs.model.scene_file import load_scene_model
 from gsffs.train.config import profile
-from gsffs.train.trainer import GeometryTrainer
+from gsffs.train.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def trained(tmp_path_factory):
         },
     )
     scene = load_scene(data)
-    GeometryTrainer(scene, cfg, root / "run").train(progress=False)
+    Trainer(scene, cfg, root / "run").train(progress=False)
     return scene, load_scene_model(root / "run")
 
 

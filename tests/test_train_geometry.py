@@ -12,7 +12,7 @@ from gsffs.data import load_scene
 from gsffs.model.scene_file import load_scene_model
 from gsffs.train.config import profile
 from gsffs.train.nvs import evaluate_nvs
-from gsffs.train.trainer import GeometryTrainer, TrainingError
+from gsffs.train.trainer import Trainer, TrainingError
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +44,11 @@ def _cfg(iterations: int, **extra):
 def test_training_improves_novel_views_and_writes_outputs(synth_dir, tmp_path):
     scene = load_scene(synth_dir)
     run = tmp_path / "run"
-    trainer = GeometryTrainer(scene, _cfg(150), run)
+    trainer = Trainer(scene, _cfg(150), run)
     trainer.init_model()
     model0 = load_like(trainer)
     before = evaluate_nvs(model0, scene, scene.split("query"))["mean_psnr"]
-    trainer = GeometryTrainer(scene, _cfg(150), run)
+    trainer = Trainer(scene, _cfg(150), run)
     result = trainer.train(progress=False)
     assert result["iterations"] == 150
     model = load_scene_model(run)
@@ -68,11 +68,11 @@ def load_like(trainer):
 
 def test_resume_continues_the_same_trajectory(synth_dir, tmp_path):
     scene = load_scene(synth_dir)
-    straight = GeometryTrainer(scene, _cfg(60), tmp_path / "a")
+    straight = Trainer(scene, _cfg(60), tmp_path / "a")
     straight.train(progress=False)
-    first = GeometryTrainer(scene, _cfg(60, checkpoint_interval=30), tmp_path / "b")
+    first = Trainer(scene, _cfg(60, checkpoint_interval=30), tmp_path / "b")
     first.train(until=30, progress=False)  # stops (and checkpoints) at 30
-    resumed = GeometryTrainer(scene, _cfg(60), tmp_path / "b")
+    resumed = Trainer(scene, _cfg(60), tmp_path / "b")
     resumed.train(resume=True, progress=False)
     assert resumed.iteration == 60
     assert len(resumed.model) == len(straight.model)
@@ -84,7 +84,7 @@ def test_resume_continues_the_same_trajectory(synth_dir, tmp_path):
 
 def test_persistent_nan_loss_stops_with_a_clear_message(synth_dir, tmp_path):
     scene = load_scene(synth_dir)
-    trainer = GeometryTrainer(scene, _cfg(100), tmp_path / "nan")
+    trainer = Trainer(scene, _cfg(100), tmp_path / "nan")
     trainer.init_model()
     for view in trainer.views(1) + trainer.views(trainer.g.downscale):
         view.image[:] = float("nan")

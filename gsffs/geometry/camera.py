@@ -39,3 +39,10 @@ class PinholeCamera:
             "width": self.width,
             "height": self.height,
         }
+
+    def at_stride(self, stride: int) -> PinholeCamera:
+        """The camera of a feature grid whose cell i covers pixels [s i, s (i + 1))."""
+        w = -(-self.width // stride)
+        h = -(-self.height // stride)
+        s = float(stride)
+        return PinholeCamera(self.fx / s, self.fy / s, self.cx / s, self.cy / s, w, h)

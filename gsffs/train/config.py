@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from gsffs.model.densify import DensifyConfig
+from gsffs.model.feature_field import FeatureConfig
 
 
 @dataclass
@@ -63,6 +64,7 @@ class TrainConfig:
     log_interval: int = 10
     n_threads: int = 0  # 0 = all cores
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
 
 
 def _scaled(cfg: TrainConfig, factor: float) -> TrainConfig:

@@ -1,4 +1,5 @@
-"""Training of the scene's Gaussians from posed images (the geometry phase, GoF style).
+"""Training a GSFF scene from posed images: the geometry phase (GoF style), then the joint
+phase (feature field + encoders, gsffs.train.features), as algorithm 1 of the paper.
 
 A run folder holds everything a run makes:
 
@@ -8,7 +9,7 @@ A run folder holds everything a run makes:
     RUN/metrics.jsonl               one line per log interval
     RUN/sfm/                        SfM points made from the images when the scene has none
     RUN/model/gaussians.ply         the final Gaussians (standard 3DGS layout)
-    RUN/model/scene.safetensors     the final model (Gaussians + 3D filter), meta in JSON
+    RUN/model/scene.safetensors     the final model (Gaussians + 3D filter [+ feature field])
 
 ``--resume`` continues from ``latest.safetensors`` with the same trajectory: the image order
 and every random draw come from one generator whose state is checkpointed.
@@ -32,10 +33,12 @@ from gsffs.data.triangulate import ensure_points
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.densify import DensifyStats, densify_and_prune, reset_opacity
+from gsffs.model.feature_field import FeatureField
 from gsffs.model.filter3d import compute_3d_filter
 from gsffs.model.gaussians import GaussianModel, load_checkpoint, save_checkpoint
 from gsffs.render import rasterize
 from gsffs.train.config import TrainConfig
+from gsffs.train.features import JointStep
 from gsffs.train.losses import photometric_loss, psnr
 
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
@@ -116,8 +119,8 @@ class AppearanceEmbedding(torch.nn.Module):
         return rgb @ self.matrix[image_slot].T + self.bias[image_slot]
 
 
-class GeometryTrainer:
-    """Trains a GaussianModel on a scene's mapping images; see the module docstring."""
+class Trainer:
+    """Trains a scene on its mapping images: geometry phase, then joint phase."""
 
     def __init__(self, scene: Scene, cfg: TrainConfig, run_dir: str | Path) -> None:
         self.scene = scene
@@ -142,6 +145,8 @@ class GeometryTrainer:
         self.bad_steps = 0
         self._views: dict[int, list[View]] = {}
         self._order: list[int] = []
+        self.features: FeatureField | None = None
+        self.joint: JointStep | None = None
 
     # ---- setup ----------------------------------------------------------------------------
     def init_model(self) -> None:
@@ -186,6 +191,45 @@ class GeometryTrainer:
         # fused: one kernel for all parameters, far less per-tensor overhead on the CPU.
         return torch.optim.Adam(groups, eps=1e-15, fused=True)
 
+    def _feature_groups(self) -> list[dict]:
+        if self.features is None:
+            return []
+        f = self.cfg.features
+        groups = [
+            {"params": [tp.planes], "lr": f.lr_triplane, "name": f"triplane_{lv}"}
+            for lv, tp in self.features.triplanes.items()
+        ]
+        groups.append(
+            {
+                "params": self.features.encoders.trainable_parameters(),
+                "lr": f.lr_encoders,
+                "name": "encoders",
+            }
+        )
+        return groups
+
+    def init_features(self) -> None:
+        """Start the joint phase: triplanes, encoders, prototypes by spectral clustering."""
+        m = self.model
+        self.features = FeatureField.create(
+            self.cfg.features,
+            m.means.detach(),
+            m.scales.detach(),
+            m.unit_quats.detach(),
+            self.cfg.seed,
+        )
+        self._attach_joint()
+        for group in self._feature_groups():
+            self.optimizer.add_param_group(group)
+
+    def _attach_joint(self) -> None:
+        dist = self.scene.scale_facts()["median_camera_distance"]
+        self.joint = JointStep(self.cfg.features, self.features, self.generator, dist)
+
+    @property
+    def in_joint_phase(self) -> bool:
+        return self.iteration >= self.g.iterations
+
     def update_filter(self) -> None:
         views = self.views(1)
         self.filter_3d = compute_3d_filter(
@@ -217,14 +261,13 @@ class GeometryTrainer:
         )
 
     # ---- one step -------------------------------------------------------------------------
-    def render_view(self, view: View, sh_degree: int | None = None):
-        model = self.model
-        colors = model.colors(view.center, sh_degree)
+    def _rasterize(self, colors: torch.Tensor, view: View):
+        m = self.model
         return rasterize(
-            model.means,
-            model.unit_quats,
-            model.scales,
-            model.opacities,
+            m.means,
+            m.unit_quats,
+            m.scales,
+            m.opacities,
             colors,
             view.w2c,
             view.camera,
@@ -232,9 +275,14 @@ class GeometryTrainer:
             n_threads=self.cfg.n_threads or None,
         )
 
+    def render_view(self, view: View, sh_degree: int | None = None):
+        return self._rasterize(self.model.colors(view.center, sh_degree), view)
+
     def step(self) -> dict[str, float]:
         it = self.iteration
         g = self.g
+        if self.in_joint_phase and self.features is None:
+            self.init_features()
         factor = g.downscale if it < g.downscale_until else 1
         slot = self._next_slot()
         view = self.views(factor)[slot]
@@ -243,8 +291,17 @@ class GeometryTrainer:
             if group["name"] == "means":
                 group["lr"] = self._means_lr(it)
 
-        out = self.render_view(view, sh_degree)
-        rgb = out.render
+        n_threads = self.cfg.n_threads or None
+        colors = self.model.colors(view.center, sh_degree)
+        if self.joint is not None:
+            per_g = self.joint.per_gaussian(self.model)
+            rendered = self.joint.render(
+                self.model, colors, per_g, view.w2c, view.camera, self.filter_3d, n_threads
+            )
+            out = rendered.full
+        else:
+            out = self._rasterize(colors, view)
+        rgb = out.render[..., :3]
         if self.appearance is not None:
             rgb = self.appearance(rgb, slot)
         loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
@@ -255,6 +312,27 @@ class GeometryTrainer:
                 d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
                 loss = loss + g.lambda_depth * d_loss
                 terms["depth"] = float(d_loss.detach())
+        if self.joint is not None:
+            f = self.cfg.features
+            maps = self.joint.level_maps(rendered, self.joint.encode(view.image))
+            pixels = self.joint.sample(rendered, f.num_pairs)
+            if len(pixels) > 1:
+                mvr = None
+                if f.use_mvr:
+                    mvr = self.joint.cross_view(
+                        self.model,
+                        colors,
+                        per_g,
+                        view.w2c,
+                        view.camera,
+                        rendered,
+                        pixels,
+                        self.filter_3d,
+                        n_threads,
+                    )
+                feature_terms = self.joint.terms(maps, pixels, mvr)
+                loss = loss + self.joint.weighted(feature_terms)
+                terms.update({k: float(v.detach()) for k, v in feature_terms.items()})
 
         if not torch.isfinite(loss):
             self.optimizer.zero_grad(set_to_none=True)
@@ -277,10 +355,13 @@ class GeometryTrainer:
                     self.stats.update(grad, out.radii, out.width, out.height)
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        if self.joint is not None:
+            self.joint.update_prototypes(per_g)
 
         it1 = it + 1
         if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
             prune_large = it1 > g.opacity_reset_interval
+            old_means = self.model.means.detach().clone()
             densify_and_prune(
                 self.model,
                 self.optimizer,
@@ -290,6 +371,9 @@ class GeometryTrainer:
                 prune_large,
                 self.generator,
             )
+            if self.features is not None:  # densifying in the joint phase: carry the labels over
+                for protos in self.features.prototypes.values():
+                    protos.relabel(self.model.means.detach(), old_means)
             self.update_filter()
         elif it1 % 100 == 0 and it1 >= g.densify_until:
             self.update_filter()  # GoF keeps the filter current after densification ends
@@ -333,6 +417,9 @@ class GeometryTrainer:
             "config": to_dict(self.cfg),
             "extent": self.extent,
         }
+        if self.features is not None:
+            tensors.update(self.features.tensors())
+            meta["features"] = self.features.meta()
         save_checkpoint(self.checkpoint_path, tensors, meta)
 
     def load_checkpoint(self) -> None:
@@ -345,6 +432,10 @@ class GeometryTrainer:
             with torch.no_grad():
                 self.appearance.matrix.copy_(tensors["appearance.matrix"])
                 self.appearance.bias.copy_(tensors["appearance.bias"])
+        self.features, self.joint = None, None
+        if "features" in meta:
+            self.features = FeatureField.from_tensors(tensors, meta["features"])
+            self._attach_joint()
         self.optimizer = self._make_optimizer()
         for grp in self.optimizer.param_groups:
             for k, p in enumerate(grp["params"]):
@@ -383,6 +474,7 @@ class GeometryTrainer:
         tensors["filter_3d"] = self.filter_3d.contiguous()
         meta = {
             "kind": "gsffs.scene",
+            "has_features": self.features is not None,
             "iteration": self.iteration,
             "sh_degree": self.model.sh_degree,
             "extent": self.extent,
@@ -390,14 +482,17 @@ class GeometryTrainer:
             "config": to_dict(self.cfg),
             "data": str(self.scene.source.get("path")),
         }
+        if self.features is not None:
+            tensors.update(self.features.tensors())
+            meta["features"] = self.features.meta()
         save_checkpoint(model_dir / "scene.safetensors", tensors, meta)
 
     # ---- the loop -------------------------------------------------------------------------
     def train(self, until: int | None = None, resume: bool = False, progress: bool = True) -> dict:
-        """Train to iteration ``until`` (default: the end of the geometry phase)."""
+        """Train to iteration ``until`` (default: the end of both phases, total_iterations)."""
         from tqdm import tqdm
 
-        until = self.g.iterations if until is None else until
+        until = self.cfg.total_iterations if until is None else until
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.run_dir / "config.json", json.dumps(to_dict(self.cfg), indent=2))
         if resume and self.checkpoint_path.is_file():
@@ -407,7 +502,7 @@ class GeometryTrainer:
         start = self.iteration
         t0 = time.perf_counter()
         metrics_path = self.run_dir / "metrics.jsonl"
-        bar = tqdm(total=until, initial=start, disable=not progress, desc="geometry", unit="it")
+        bar = tqdm(total=until, initial=start, disable=not progress, desc="train", unit="it")
         last: dict[str, float] = {}
         try:
             while self.iteration < until:
@@ -419,10 +514,11 @@ class GeometryTrainer:
                     record["elapsed_s"] = time.perf_counter() - t0
                     with open(metrics_path, "a") as f:
                         f.write(json.dumps(record) + "\n")
+                    bar.set_description(
+                        "joint" if self.in_joint_phase else "geometry", refresh=False
+                    )
                     bar.set_postfix(
-                        loss=f"{terms.get('loss', float('nan')):.4f}",
-                        psnr=f"{terms.get('psnr', float('nan')):.2f}",
-                        n=len(self.model),
+                        {k: f"{v:.3g}" for k, v in terms.items()} | {"n": len(self.model)},
                         refresh=False,
                     )
                 bar.update(1)

@@ -1,0 +1,221 @@
+"""The joint phase: Gaussian Splatting Feature Fields learned with the 2D encoders (paper sec. 3-4,
+appendix A-B, algorithm 1).
+
+Per iteration, for a random mapping image I at pose P and each level (coarse, fine):
+  * the encoders give F2D (and the segmentation head S2D) of I;
+  * each Gaussian's volumetric feature g_i comes from the level's triplane (the
+    covariance-kernel encoding) and its soft assignment l_i = softmax(g_i . p_k) to the
+    level's prototypes; [g_i, l_i] (and RGB at the fine level) are rendered in ONE rasterizer
+    pass per level: F3D, S3D;
+  * N pixels are sampled where the render is opaque; multi-view regularisation renders a pose
+    P^ near P, encodes the rendered image, finds cycle-consistent correspondences with both
+    depths and swaps a fraction of the pairs (sec. 3.2);
+  * L = L_PHO + .5 L_NCE + .5 L_PRO + .5 L_CE + .1 L_TVL + .05 L_Depth (summed over levels),
+    with the Sinkhorn-Knopp assignments shared by L_PRO and L_CE;
+  * prototypes follow the Gaussians' features by EMA (alpha 0.9995) within the spectral
+    clusters found at the start of the phase.
+
+Choices the paper leaves open: rendered features are L2-normalised per pixel before the
+losses (the encoders' features are unit vectors and the losses compare dot products at
+tau = 0.05); the coarse level renders at the coarse encoder's grid (camera K / stride), the
+fine level at the working resolution; the MVR image is detached before it is encoded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from gsffs.geometry.camera import PinholeCamera
+from gsffs.model.encoders import sample_features
+from gsffs.model.feature_field import FeatureConfig, FeatureField
+from gsffs.render import rasterize
+from gsffs.train.losses import info_nce, prototype_assignments, prototypical_loss, segmentation_ce
+from gsffs.train.multiview import cycle_correspondences, random_nearby_pose, swap_pairs
+
+
+@dataclass
+class LevelMaps:
+    """One level's rendered and extracted maps at one pose."""
+
+    f3d: torch.Tensor  # [h, w, D] rendered features (not normalised)
+    s3d: torch.Tensor  # [h, w, K] rendered soft assignments
+    alpha: torch.Tensor  # [h, w]
+    f2d: torch.Tensor  # [D, h2, w2] encoder features (unit), at ``stride``
+    logits2d: torch.Tensor  # [K, h2, w2]
+    stride: int  # of the rendered map and of the encoder map (1 for fine)
+
+
+def _lookup(
+    maps: LevelMaps, pixels: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(f3d unit, s3d, f2d unit, logits2d) at full-resolution pixel positions [M, 2]."""
+    rendered = torch.cat([maps.f3d, maps.s3d], -1).permute(2, 0, 1)
+    r = sample_features(rendered, maps.stride, pixels, normalize=False)
+    d = maps.f3d.shape[-1]
+    f3d = F.normalize(r[:, :d], dim=1)
+    e = sample_features(
+        torch.cat([maps.f2d, maps.logits2d], 0), maps.stride, pixels, normalize=False
+    )
+    return f3d, r[:, d:], F.normalize(e[:, :d], dim=1), e[:, d:]
+
+
+@dataclass
+class Rendered:
+    """The passes at one pose: the full-resolution one (RGB [+ fine level]) and the coarse one."""
+
+    full: object  # RenderOutput at the working resolution; channels [rgb, (g_f, l_f)]
+    coarse: object | None  # RenderOutput on the coarse grid; channels [g_c, l_c]
+
+
+class JointStep:
+    """Renders the levels and computes the joint-phase terms for one view (used by Trainer)."""
+
+    def __init__(
+        self,
+        cfg: FeatureConfig,
+        field_: FeatureField,
+        generator: torch.Generator,
+        scene_distance: float,
+    ) -> None:
+        self.cfg = cfg
+        self.field = field_
+        self.generator = generator
+        self.scene_distance = scene_distance
+
+    @property
+    def stride(self) -> int:
+        return self.field.encoders.coarse_stride
+
+    def per_gaussian(self, model) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """(g_i, l_i) per level: triplane features and soft assignments to the prototypes."""
+        out = {}
+        for lv in self.cfg.levels:
+            g = self.field.gaussian_features(lv, model.means, model.scales, model.unit_quats)
+            out[lv] = (g, self.field.prototypes[lv].soft_assign(g))
+        return out
+
+    def render(
+        self,
+        model,
+        rgb: torch.Tensor,
+        per_g: dict,
+        pose: torch.Tensor,
+        camera: PinholeCamera,
+        filter_3d,
+        n_threads,
+    ) -> Rendered:
+        args = (model.means, model.unit_quats, model.scales, model.opacities)
+        chans = [rgb] + (list(per_g["fine"]) if "fine" in per_g else [])
+        full = rasterize(
+            *args, torch.cat(chans, 1), pose, camera, filter_3d=filter_3d, n_threads=n_threads
+        )
+        coarse = None
+        if "coarse" in per_g:
+            coarse = rasterize(
+                *args,
+                torch.cat(per_g["coarse"], 1),
+                pose,
+                camera.at_stride(self.stride),
+                filter_3d=filter_3d,
+                n_threads=n_threads,
+            )
+        return Rendered(full, coarse)
+
+    def level_maps(self, rendered: Rendered, enc: dict[str, torch.Tensor]) -> dict[str, LevelMaps]:
+        d = self.cfg.dim
+        maps = {}
+        for lv in self.cfg.levels:
+            if lv == "fine":
+                ch, alpha, stride = rendered.full.render[..., 3:], rendered.full.alpha, 1
+            else:
+                ch, alpha, stride = rendered.coarse.render, rendered.coarse.alpha, self.stride
+            maps[lv] = LevelMaps(
+                ch[..., :d], ch[..., d:], alpha, enc[lv][0], enc[f"{lv}_logits"][0], stride
+            )
+        return maps
+
+    def encode(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.field.encoders(image.permute(2, 0, 1)[None])
+
+    def sample(self, rendered: Rendered, num: int) -> torch.Tensor:
+        """Pixel centres [M, 2] where the full-resolution render is opaque."""
+        valid = rendered.full.alpha.detach() > self.cfg.min_alpha
+        ys, xs = torch.nonzero(valid, as_tuple=True)
+        if len(xs) == 0:
+            return torch.zeros(0, 2)
+        pick = torch.randperm(len(xs), generator=self.generator)[:num]
+        return torch.stack([xs[pick], ys[pick]], 1).float() + 0.5
+
+    def cross_view(
+        self, model, rgb, per_g, pose, camera, rendered: Rendered, pixels, filter_3d, n_threads
+    ) -> dict:
+        """MVR: render a nearby pose, encode its image, and find the partners of ``pixels``."""
+        cfg = self.cfg
+        pose_b = random_nearby_pose(
+            pose.detach().double(),
+            cfg.mvr_max_rotation_deg,
+            cfg.mvr_max_translation * self.scene_distance,
+            self.generator,
+        ).to(pose.dtype)
+        rendered_b = self.render(model, rgb, per_g, pose_b, camera, filter_3d, n_threads)
+        image_b = rendered_b.full.render[..., :3].detach().clamp(0, 1)
+        maps_b = self.level_maps(rendered_b, self.encode(image_b))
+        out = {}
+        for lv in cfg.levels:
+            thr = cfg.mvr_threshold_coarse if lv == "coarse" else cfg.mvr_threshold_fine
+            _, pix_b, valid = cycle_correspondences(
+                rendered.full.depth.detach(),
+                camera,
+                pose.detach().double(),
+                rendered_b.full.depth.detach(),
+                camera,
+                pose_b.double(),
+                pixels,
+                thr,
+            )
+            out[lv] = (torch.nonzero(valid).flatten(), *_lookup(maps_b[lv], pix_b.to(pixels.dtype)))
+        return out
+
+    def terms(
+        self, maps: dict[str, LevelMaps], pixels: torch.Tensor, mvr: dict | None
+    ) -> dict[str, torch.Tensor]:
+        """NCE, PRO and CE per level on the sampled pixels, with the MVR swaps."""
+        cfg = self.cfg
+        d = cfg.dim
+        terms: dict[str, torch.Tensor] = {}
+        for lv in cfg.levels:
+            f3d, s3d, f2d, logits = _lookup(maps[lv], pixels)
+            if mvr is not None and len(mvr[lv][0]):
+                idx, f3d_b, s3d_b, f2d_b, logits_b = mvr[lv]
+                n3, n2 = swap_pairs(
+                    torch.cat([f3d[idx], s3d[idx]], 1),
+                    torch.cat([f2d[idx], logits[idx]], 1),
+                    torch.cat([f3d_b, s3d_b], 1),
+                    torch.cat([f2d_b, logits_b], 1),
+                    cfg.mvr_fraction,
+                    self.generator,
+                )
+                f3d, s3d = f3d.index_put((idx,), n3[:, :d]), s3d.index_put((idx,), n3[:, d:])
+                f2d, logits = f2d.index_put((idx,), n2[:, :d]), logits.index_put((idx,), n2[:, d:])
+            protos = self.field.prototypes[lv].features.detach()
+            _, assign = prototype_assignments(f2d, f3d, protos, cfg.tau)
+            terms[f"nce_{lv}"] = info_nce(f3d, f2d, cfg.tau)
+            terms[f"pro_{lv}"] = prototypical_loss(f3d, f2d, protos, assign, cfg.tau)
+            if cfg.use_ce:
+                terms[f"ce_{lv}"] = segmentation_ce(logits, s3d, assign)
+        return terms
+
+    def weighted(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        weight = {"nce": cfg.lambda_nce, "pro": cfg.lambda_pro, "ce": cfg.lambda_ce}
+        total = sum(weight[k.split("_")[0]] * v for k, v in terms.items())
+        tv = sum(tp.total_variation() for tp in self.field.triplanes.values())
+        return total + cfg.lambda_tv * tv
+
+    @torch.no_grad()
+    def update_prototypes(self, per_g: dict) -> None:
+        for lv, (g, _) in per_g.items():
+            self.field.prototypes[lv].ema_update(g.detach(), self.cfg.ema)
