@@ -147,7 +147,19 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--profile", default="cpu", choices=["cpu", "paper"], help="named config (default: cpu)"
     )
-    p.add_argument("--stage", default="geometry", choices=["geometry"], help="what to train")
+    p.add_argument(
+        "--stage",
+        default="all",
+        choices=["all", "geometry", "features"],
+        help="all: geometry then joint phase; geometry: the photometric (GoF) phase only; "
+        "features: the joint phase, continuing a geometry run (--resume, or --init RUN)",
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="RUN",
+        help="with --stage features: the geometry run to start from",
+    )
     p.add_argument("--downscale", type=float, default=None, help="working resolution = native / F")
     p.add_argument("--config", default=None, help="YAML file of config overrides")
     p.add_argument(
@@ -176,6 +188,33 @@ def resolve_train_config(args: argparse.Namespace):
     return cfg
 
 
+def start_from_geometry(trainer, init: str | None) -> None:
+    """--stage features: copy the geometry run's checkpoint in (if --init), check its phase."""
+    import shutil
+    from pathlib import Path
+
+    from gsffs.errors import InputError
+    from gsffs.model.gaussians import load_checkpoint
+
+    if init is not None:
+        src = Path(init) / "checkpoints" / "latest.safetensors"
+        if not src.is_file():
+            raise InputError(
+                "no checkpoint in the geometry run (checkpoints/latest.safetensors)", init
+            )
+        trainer.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, trainer.checkpoint_path)
+    if not trainer.checkpoint_path.is_file():
+        raise InputError("--stage features needs a geometry run: give --init RUN", trainer.run_dir)
+    done = int(load_checkpoint(trainer.checkpoint_path)[1]["iteration"])
+    if done < trainer.g.iterations:
+        raise InputError(
+            f"the geometry phase ended at iteration {trainer.g.iterations} but this run stopped at "
+            f"{done}: finish it with --stage geometry --resume first",
+            trainer.checkpoint_path,
+        )
+
+
 @command("train", "train a scene's Gaussians from posed images (GoF style)", _train_arguments)
 def train(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
@@ -184,8 +223,13 @@ def train(args: argparse.Namespace) -> int:
     cfg = resolve_train_config(args)
     scene = load_scene(args.data, format=args.format, downscale=cfg.image_downscale)
     trainer = Trainer(scene, cfg, args.out)
+    until = cfg.geometry.iterations if args.stage == "geometry" else cfg.total_iterations
+    resume = args.resume
+    if args.stage == "features":
+        start_from_geometry(trainer, args.init)
+        resume = True
     try:
-        result = trainer.train(resume=args.resume, progress=not args.quiet)
+        result = trainer.train(until=until, resume=resume, progress=not args.quiet)
     except TrainingError as e:
         print(f"gsffs train: stopped: {e}", file=sys.stderr)
         return 1
@@ -307,6 +351,164 @@ def evaluate(args: argparse.Namespace) -> int:
         write_json_atomic(args.json, report)
     if args.plot:
         plot_cumulative({name: report}, args.plot)
+    return 0
+
+
+# ---- localize / export-private ------------------------------------------------------------
+
+
+def _localize_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model", required=True, help="run folder, scene.safetensors, or a private scene"
+    )
+    p.add_argument("--data", required=True, help="scene with the query (and mapping) images")
+    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    p.add_argument("--split", default="query", help="queries: the images of this split")
+    p.add_argument("--images", default=None, metavar="LIST", help="or: a file of image names")
+    p.add_argument("--mode", default="feature", choices=["feature", "privacy", "photometric"])
+    p.add_argument(
+        "--profile",
+        default="cpu",
+        choices=["cpu", "7scenes", "cambridge", "indoor6"],
+        help="refinement steps and learning rates (default: cpu)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a refinement setting, e.g. --set fine_steps=200",
+    )
+    init = p.add_mutually_exclusive_group()
+    init.add_argument(
+        "--pairs", default=None, help="hloc pairs file (query db) for the initial pose"
+    )
+    init.add_argument("--init-poses", default=None, help="initial poses (hloc pose file)")
+    p.add_argument(
+        "--downscale", type=float, default=None, help="working resolution (default: the model's)"
+    )
+    p.add_argument("--out", required=True, help="pose file to write (timing JSON goes beside it)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (threads divided)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _query_indices(scene, args) -> list[int]:
+    from pathlib import Path
+
+    from gsffs.errors import InputError
+
+    if args.images:
+        path = Path(args.images)
+        if not path.is_file():
+            raise InputError("image list not found", path)
+        names = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+        out = []
+        for lineno, name in enumerate(names, 1):
+            if name not in scene.names:
+                raise InputError(f"image {name!r} is not in the scene", path, lineno)
+            out.append(scene.index(name))
+        return out
+    queries = scene.split(args.split)
+    if not queries:
+        raise InputError(f"the scene has no images in split {args.split!r}", args.data)
+    return queries
+
+
+@command("localize", "estimate query poses by feature / label / RGB alignment", _localize_arguments)
+def localize(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from gsffs.atomic import write_json_atomic
+    from gsffs.configs import apply_overrides, parse_set_args
+    from gsffs.data import load_scene
+    from gsffs.geometry import read_poses, write_poses
+    from gsffs.localize.pipeline import (
+        LOCALIZE_PROFILES,
+        Localizer,
+        initial_poses,
+        localize_queries,
+        resolve_model,
+    )
+    from gsffs.localize.private_scene import PrivateScene
+    from gsffs.localize.retrieval import read_pairs
+
+    model = resolve_model(args.model)
+    downscale = args.downscale
+    if downscale is None:
+        meta = {} if isinstance(model, PrivateScene) else model.meta
+        downscale = float(meta.get("config", {}).get("image_downscale", 1.0))
+    scene = load_scene(args.data, format=args.format, downscale=downscale)
+    queries = _query_indices(scene, args)
+    cfg = apply_overrides(
+        dataclasses.replace(LOCALIZE_PROFILES[args.profile]), parse_set_args(args.overrides)
+    )
+    localizer = Localizer(model, scene, args.mode, cfg)
+    pairs = init = None
+    if args.pairs:
+        mapping = [scene.names[i] for i in localizer.mapping]
+        pairs = read_pairs(args.pairs, [scene.names[i] for i in queries], mapping)
+    if args.init_poses:
+        init = read_poses(args.init_poses)
+    starts = initial_poses(localizer, queries, pairs, init)
+    worker_args = {
+        "model": str(args.model),
+        "data": str(args.data),
+        "format": args.format,
+        "downscale": downscale,
+    }
+    poses, records = localize_queries(
+        localizer, queries, starts, args.workers, worker_args, progress=not args.quiet
+    )
+    out = Path(args.out)
+    write_poses(out, poses)
+    init_file = out.with_name(out.stem + "_init.txt")
+    write_poses(init_file, {scene.names[i]: starts[i][0] for i in queries})
+    write_json_atomic(
+        out.with_suffix(".json"),
+        {
+            "mode": args.mode,
+            "profile": args.profile,
+            "config": dataclasses.asdict(cfg),
+            "model": str(args.model),
+            "data": str(args.data),
+            "workers": args.workers,
+            "initial_poses": str(init_file),
+            "queries": records,
+        },
+    )
+    secs = [r["seconds"] for r in records]
+    print(
+        f"localized {len(poses)} queries ({args.mode}) in {sum(secs):.0f} s "
+        f"({sum(secs) / max(len(secs), 1):.1f} s per query) -> {out}"
+    )
+    return 0
+
+
+def _export_private_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
+    p.add_argument("--out", required=True, help="private scene file to write (.safetensors)")
+
+
+@command(
+    "export-private",
+    "write the privacy-preserving scene: geometry + labels only",
+    _export_private_arguments,
+)
+def export_private_cmd(args: argparse.Namespace) -> int:
+    from gsffs.localize.private_scene import export_private
+    from gsffs.model.scene_file import load_scene_model
+
+    report = export_private(load_scene_model(args.model), args.out)
+    mib = 1024 * 1024
+    print(
+        f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "
+        f"{report['private_scene_bytes'] / mib:.2f} MiB (geometry + labels "
+        f"{report['private_geometry_and_labels_bytes'] / mib:.2f} MiB, encoders "
+        f"{report['encoder_bytes'] / mib:.2f} MiB); "
+        f"full scene {report['full_scene_bytes'] / mib:.2f} MiB"
+    )
     return 0
 
 

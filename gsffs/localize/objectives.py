@@ -58,3 +58,58 @@ def photometric_objective(
         return ((out.render - image) ** 2)[valid].mean()
 
     return objective
+
+
+def feature_objective(
+    geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    features: torch.Tensor,
+    f2d: torch.Tensor,
+    camera: PinholeCamera,
+    filter_3d: torch.Tensor | None = None,
+    min_alpha: float = 0.5,
+    mask: torch.Tensor | None = None,
+    n_threads: int | None = None,
+) -> Objective:
+    """GSFFs-PR Feature: mean over valid pixels of ||F2D - F3D(P)||^2.
+
+    ``geometry`` = (means, quats, scales, opacities); ``features`` [N, D] per Gaussian;
+    ``f2d`` [D, h, w] unit encoder features on the grid of ``camera`` (for the coarse level the
+    camera at the encoder's stride). Rendered features are L2-normalised per pixel, as in
+    training.
+    """
+    target = f2d.permute(1, 2, 0).detach()
+
+    def objective(w2c: torch.Tensor) -> torch.Tensor:
+        out = rasterize(*geometry, features, w2c, camera, filter_3d=filter_3d, n_threads=n_threads)
+        valid = _valid(out, min_alpha, mask)
+        if not valid.any():
+            return out.render.sum() * float("nan")
+        f3d = torch.nn.functional.normalize(out.render, dim=-1)
+        return ((f3d - target) ** 2).sum(-1)[valid].mean()
+
+    return objective
+
+
+def label_objective(
+    geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    one_hot: torch.Tensor,
+    labels2d: torch.Tensor,
+    camera: PinholeCamera,
+    min_alpha: float = 0.5,
+    mask: torch.Tensor | None = None,
+    n_threads: int | None = None,
+) -> Objective:
+    """GSFFs-PR Privacy: CE(S2D, S3D(P)) with S3D the alpha-blended one-hot labels [N, K] and
+    S2D the query's label map [h, w] (argmax of the segmentation head: all a client sends)."""
+    target = labels2d.long()[..., None]
+
+    def objective(w2c: torch.Tensor) -> torch.Tensor:
+        out = rasterize(*geometry, one_hot, w2c, camera, n_threads=n_threads)
+        valid = _valid(out, min_alpha, mask)
+        if not valid.any():
+            return out.render.sum() * float("nan")
+        s3d = out.render / out.render.sum(-1, keepdim=True).clamp(min=1e-6)
+        nll = -torch.log(s3d.gather(-1, target)[..., 0].clamp(min=1e-6))
+        return nll[valid].mean()
+
+    return objective

@@ -58,8 +58,12 @@ def refine_pose(
     scene_distance: float,
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     patience: int = 40,
+    on_step: Callable[[str, int, float], None] | None = None,
 ) -> RefineResult:
-    """Refine ``w2c_init`` level by level; see the module docstring."""
+    """Refine ``w2c_init`` level by level; see the module docstring.
+
+    ``on_step(level name, step, loss)`` is called after every step (progress display).
+    """
     base = torch.as_tensor(np.asarray(w2c_init), dtype=torch.float32).clone()
     scale = torch.tensor([scene_distance] * 3 + [1.0] * 3) * STEP_UNIT
     best_pose = base.clone()
@@ -83,6 +87,8 @@ def refine_pose(
                 status = "diverged: non-finite loss"
                 break
             losses.append(value)
+            if on_step is not None:
+                on_step(level.name, steps, value)
             if math.isnan(initial_loss):
                 initial_loss = value
             if value < level_best:

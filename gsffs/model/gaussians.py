@@ -212,6 +212,22 @@ def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: di
     write_bytes_atomic(path, blob)
 
 
+def read_checkpoint_meta(path: str | Path) -> dict:
+    """The JSON metadata of a safetensors checkpoint, reading only its header."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint not found", path)
+    try:
+        with open(path, "rb") as f:
+            header_len = int.from_bytes(f.read(8), "little")
+            if header_len <= 0 or header_len > 100_000_000:
+                raise ValueError(f"header length {header_len}")
+            header = json.loads(f.read(header_len))
+        return json.loads(header.get("__metadata__", {}).get("gsffs", "{}"))
+    except (ValueError, json.JSONDecodeError, AttributeError) as exc:
+        raise InputError(f"not a valid safetensors file ({exc})", path) from None
+
+
 def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     """Read a safetensors checkpoint -> (tensors, metadata). Never unpickles anything."""
     from safetensors import SafetensorError

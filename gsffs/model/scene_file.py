@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from gsffs.errors import InputError
+from gsffs.model.feature_field import FeatureField
 from gsffs.model.gaussians import GaussianModel, load_checkpoint
 
 
@@ -17,6 +18,7 @@ class SceneModel:
     filter_3d: torch.Tensor | None
     meta: dict
     path: Path
+    features: FeatureField | None = None  # present once the joint phase has run
 
 
 def resolve_model_path(path: str | Path) -> Path:
@@ -39,10 +41,16 @@ def load_scene_model(path: str | Path) -> SceneModel:
     """Load a trained scene from a run folder or its scene.safetensors."""
     file = resolve_model_path(path)
     tensors, meta = load_checkpoint(file)
+    if meta.get("kind") == "gsffs.private_scene":
+        raise InputError(
+            "this is a private scene (geometry and labels only): it supports --mode privacy only",
+            file,
+        )
     if meta.get("kind") != "gsffs.scene":
         raise InputError(f"not a gsffs scene file (kind={meta.get('kind')!r})", file)
     try:
         gaussians = GaussianModel.from_tensors(tensors)
     except KeyError as exc:
         raise InputError(f"scene file lacks tensor {exc}", file) from None
-    return SceneModel(gaussians, tensors.get("filter_3d"), meta, file)
+    features = FeatureField.from_tensors(tensors, meta["features"]) if "features" in meta else None
+    return SceneModel(gaussians, tensors.get("filter_3d"), meta, file, features)

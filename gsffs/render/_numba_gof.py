@@ -1,0 +1,570 @@
+"""Numba CPU kernels of the GoF ray-Gaussian rasterizer (forward and backward); see ``gof``.
+
+Same layout as the EWA kernels (``_numba_kernels``, METHOD_NOTES 5): ``prange`` over tiles,
+the tile's front-to-back list outer, its pixels inner and branch-free so LLVM vectorises
+them; per pixel the forward keeps the final transmittance and the count of entries up to
+its last blended Gaussian, and the backward walks back to front from there, recomputing
+alpha with the one inlined helper :func:`_ray_eval` and the transmittance by division.
+
+Per Gaussian the kernels read 20 ray-space numbers (``gof.gof_ray_params``): ``W`` (0..8,
+row-major 3x3), ``K`` (9..14, the first two columns of a 3x3, row-major 3x2), ``u``
+(15..16) and ``B`` (17..19). For the pixel ray r = (rx, ry, 1): d = W r,
+e = K (rx - ux, ry - uy), a = |d|^2, b = B.r, depth t = -b / a, power = -|e|^2 / (2 a),
+alpha = min(0.99, opacity exp(power)); normal = -normalise(W^T d). This is GoF's
+a = r^T M r, b_GoF = 2 B.r, c - b_GoF^2 / 4a with M = W^T W written without cancellation:
+|o x d|^2 / |d|^2 = |o|^2 - (o.d)^2 / |d|^2 (o = camera centre in the Gaussian's
+normalised frame), o x W r = K (r - r_c) because o x W r_c = 0 on the ray r_c through the
+centre (u = its image-plane point). GoF evaluates c - b^2/4a in double on the GPU; in
+float32 it loses ~ eps |o|^2 (|o| = distance / scale ~ 1e3..1e4), this form ~ eps |o|.
+
+Extra per-pixel outputs, blended with the colour weights w = T alpha: the normal (3), the
+depth sum(w t), the median depth (t of the median contributor) and the raw distortion
+sum_i w_i sum_{j<i} w_j (m_i - m_j)^2 in NDC depth m = far (t - near) / ((far - near) t),
+with every m measured from a per-tile reference m_ref (the NDC depth of the tile's front
+entry; the sum is invariant to that shift, and without it float32 loses ~1e-3 of it to
+cancellation, as GoF's does).
+
+Backward: for a blended pair the loss depends on w through dL/dw = c.dL/dC + n.dL/dN +
+t dL/dDepth + dDist/dw dL/dDist (dDist/dw_i = m_i^2 A + D2 - 2 m_i D1 with the pixel's
+final totals A = sum w, D1 = sum w m, D2 = sum w m^2), so one running scalar
+S = sum_{j behind} w_j dL/dw_j per pixel gives dL/dalpha = T dL/dw + (extra - S)/(1 - alpha)
+(no per-channel "colour behind" buffer). Gradients go per intersection entry into
+[M, 21 + C] (W 9, K 6, u 2, B 3, opacity, channels), then a fixed-order reduce per
+Gaussian.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from gsffs.render._numba_kernels import _fexp
+
+# Index of each constant in the ``consts`` array handed to the kernels.
+(
+    C_HALF,
+    C_ALPHA_MAX,
+    C_ALPHA_MIN,
+    C_T_MIN,
+    C_ONE,
+    C_ZERO,
+    C_NEAR,
+    C_NDC,
+    C_NORMAL_EPS,
+    C_TWO,
+) = range(10)
+N_PARAMS = 20  # ray-space numbers per Gaussian: W (9), K (6), u (2), B (3)
+N_GRAD_FIXED = 21  # per-entry gradient columns before the channels: W, K, u, B, opacity
+NORMAL_EPS = 1e-7  # GoF: |M r| = sqrt(|M r|^2 + 1e-7)
+
+
+def make_consts(
+    dtype, alpha_min: float, alpha_max: float, t_min: float, near: float, far: float
+) -> np.ndarray:
+    """The kernels' constants in ``dtype`` (numba float literals would be float64)."""
+    ndc = far / (far - near)
+    return np.array(
+        [0.5, alpha_max, alpha_min, t_min, 1.0, 0.0, near, ndc, NORMAL_EPS, 2.0], dtype=dtype
+    )
+
+
+@njit(inline="always")
+def _load(geom, gid):
+    """The 20 ray-space numbers of Gaussian ``gid`` as scalars (hoisted out of pixel loops)."""
+    g = geom[gid]
+    return (
+        g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8],
+        g[9], g[10], g[11], g[12], g[13], g[14], g[15], g[16],
+        g[17], g[18], g[19],
+    )  # fmt: skip
+
+
+@njit(inline="always", fastmath=True)
+def _ray_eval(rx, ry, g, op, half, alpha_max, alpha_min, near, zero, one):
+    """Everything about one (pixel ray, Gaussian) pair; alpha is 0 where the pair is skipped.
+
+    The one place alpha is computed: forward and backward both call it, so their skip
+    decisions (depth <= near, alpha < 1/255) agree bit for bit. Returns
+    (d0, d1, d2, e0, e1, e2, dx, dy, b, 1/a, t, q, G, alpha) with q = |e|^2,
+    G = exp(-q / 2a).
+    """
+    d0 = g[0] * rx + g[1] * ry + g[2]
+    d1 = g[3] * rx + g[4] * ry + g[5]
+    d2 = g[6] * rx + g[7] * ry + g[8]
+    dx = rx - g[15]
+    dy = ry - g[16]
+    e0 = g[9] * dx + g[10] * dy
+    e1 = g[11] * dx + g[12] * dy
+    e2 = g[13] * dx + g[14] * dy
+    b = g[17] * rx + g[18] * ry + g[19]
+    ainv = one / (d0 * d0 + d1 * d1 + d2 * d2)  # a > 0: W is invertible (scales >= 3e-4)
+    t = -b * ainv
+    q = e0 * e0 + e1 * e1 + e2 * e2
+    gv = _fexp(-half * q * ainv)
+    alpha = min(alpha_max, op * gv)
+    alpha = alpha if (t > near) & (alpha >= alpha_min) else zero
+    return d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, alpha
+
+
+@njit(inline="always", fastmath=True)
+def _normal(g, d0, d1, d2, eps, one):
+    """(M r = W^T d, 1 / sqrt(|M r|^2 + eps)); the rendered normal is -(M r) / length."""
+    n0 = g[0] * d0 + g[3] * d1 + g[6] * d2
+    n1 = g[1] * d0 + g[4] * d1 + g[7] * d2
+    n2 = g[2] * d0 + g[5] * d1 + g[8] * d2
+    inv_len = one / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + eps)
+    return n0, n1, n2, inv_len
+
+
+@njit(inline="always")
+def _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
+    """True when Gaussian ``gid``'s conservative alpha >= 1/255 box misses the tile's rays.
+
+    ``bounds`` [N, 4] float64 (rx0, rx1, ry0, ry1) from ``gof._ray_bounds``: a skipped entry
+    has alpha 0 at every pixel of the tile anyway, so skipping changes no output (it still
+    counts as tested pairs). Only whole entries are skipped: restricting the pixel loops
+    defeats the vectorisation (measured 3x slower in the EWA kernels).
+    """
+    return (
+        (bounds[gid, 1] < rx_lo)
+        | (bounds[gid, 0] > rx_hi)
+        | (bounds[gid, 3] < ry_lo)
+        | (bounds[gid, 2] > ry_hi)
+    )
+
+
+@njit(inline="always")
+def _tile_rays(rays_x, rays_y, x0, y0, tw, n_pix, rx, ry):
+    for p in range(n_pix):
+        ly = p // tw
+        rx[p] = rays_x[x0 + p - ly * tw]
+        ry[p] = rays_y[y0 + ly]
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def forward_kernel(
+    geom,
+    bounds,
+    opacities,
+    colors,
+    background,
+    rays_x,
+    rays_y,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+    consts,
+    out_render,
+    out_t_final,
+    out_normal,
+    out_depth,
+    out_median_depth,
+    out_distortion,
+    out_d1,
+    out_d2,
+    out_mref,
+    out_last,
+    out_median_pos,
+    out_median,
+    out_tile_pairs,
+):
+    """Front-to-back compositing, one tile per ``prange`` iteration.
+
+    Writes render [H, W, C] (background included), final transmittance, normal [H, W, 3]
+    (sum w n), depth sum(w t), median depth, raw distortion, the distortion totals
+    D1 = sum w m and D2 = sum w m^2 with m measured from m_ref [n_tiles] (backward),
+    last [H, W] int32 (entries up to and including the last blended one), median_pos
+    (entries up to and including the median contributor, 0 if none), median ids [H, W]
+    int64 and the pairs tested per tile.
+    """
+    dtype = geom.dtype
+    half = consts[C_HALF]
+    alpha_max = consts[C_ALPHA_MAX]
+    alpha_min = consts[C_ALPHA_MIN]
+    t_min = consts[C_T_MIN]
+    one = consts[C_ONE]
+    zero = consts[C_ZERO]
+    near = consts[C_NEAR]
+    ndc = consts[C_NDC]
+    eps = consts[C_NORMAL_EPS]
+    two = consts[C_TWO]
+    n_ch = colors.shape[1]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    for tile in prange(tiles_x * tiles_y):
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        tw = min(x0 + tile_size, width) - x0
+        th = min(y0 + tile_size, height) - y0
+        n_pix = tw * th
+        start = tile_offsets[tile]
+        end = tile_offsets[tile + 1]
+
+        rx = np.empty(n_pix, dtype)
+        ry = np.empty(n_pix, dtype)
+        _tile_rays(rays_x, rays_y, x0, y0, tw, n_pix, rx, ry)
+        rx_lo, rx_hi = float(rays_x[x0]), float(rays_x[x0 + tw - 1])
+        ry_lo, ry_hi = float(rays_y[y0]), float(rays_y[y0 + th - 1])
+        trans = np.full(n_pix, one, dtype)
+        active = np.full(n_pix, one, dtype)  # 1 until the pixel terminates, then 0
+        weight = np.empty(n_pix, dtype)
+        last = np.zeros(n_pix, np.int32)
+        med_pos = np.zeros(n_pix, np.int32)
+        med_id = np.full(n_pix, -1, np.int32)
+        med_t = np.zeros(n_pix, dtype)
+        nx = np.zeros(n_pix, dtype)
+        ny = np.zeros(n_pix, dtype)
+        nz = np.zeros(n_pix, dtype)
+        dep = np.zeros(n_pix, dtype)
+        dist = np.zeros(n_pix, dtype)
+        dist1 = np.zeros(n_pix, dtype)
+        dist2 = np.zeros(n_pix, dtype)
+        acc = np.zeros((n_pix, n_ch), dtype)
+        # Distortion is invariant to shifting every m of a pixel by one constant: measure m
+        # from the NDC depth of the tile's front entry (on its first pixel's ray), so that
+        # float32 does not cancel ~m^2 terms (a per-tile scalar: one more per-pixel array
+        # stops LLVM vectorising the pixel loop).
+        m_ref = zero
+        if end > start:
+            t0 = _ray_eval(
+                rx[0], ry[0], _load(geom, np.int32(flatten_ids[start])), one, half,
+                alpha_max, alpha_min, near, zero, one,
+            )[10]  # fmt: skip
+            m_ref = ndc * (one - near / t0) if t0 > near else zero
+        out_mref[tile] = m_ref
+
+        n_active = n_pix
+        pairs = 0  # each entry is tested by the pixels still active before it
+        for j in range(start, end):
+            gid = np.int32(flatten_ids[j])
+            g = _load(geom, gid)
+            op = opacities[gid]
+            jj = np.int32(j - start + 1)
+            n_term = zero  # a float count: integer reductions of bools stop vectorisation
+            if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
+                pairs += n_active
+                continue
+            for p in range(n_pix):
+                d0, d1, d2, _, _, _, _, _, _, _, t, _, _, alpha = _ray_eval(
+                    rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
+                )
+                t_before = trans[p]
+                t_after = t_before * (one - alpha)
+                ok = (active[p] > zero) & (alpha > zero)
+                term = ok & (t_after <= t_min)
+                blend = ok & (t_after > t_min)
+                w = t_before * alpha if blend else zero
+                weight[p] = w
+                trans[p] = t_after if blend else t_before
+                is_med = blend & (t_before > half)
+                med_pos[p] = jj if is_med else med_pos[p]
+                med_id[p] = gid if is_med else med_id[p]
+                med_t[p] = t if is_med else med_t[p]
+                ts = t if blend else one
+                m = ndc * (one - near / ts)
+                # Distortion is invariant to shifting every m of a pixel: measure m from the
+                # pixel's first blended Gaussian, so float32 does not cancel ~m^2 terms.
+                m = m - m_ref
+                last[p] = jj if blend else last[p]
+                active[p] = zero if term else active[p]
+                n_term += one if term else zero
+                # Geometry channels; w = 0 leaves them unchanged (ts keeps 1/t finite).
+                n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
+                wn = -w * inv_len
+                nx[p] += wn * n0
+                ny[p] += wn * n1
+                nz[p] += wn * n2
+                dep[p] += w * t
+                d1p = dist1[p]
+                d2p = dist2[p]
+                err = m * m * (one - t_before) + d2p - two * m * d1p
+                dist[p] += err * w
+                dist1[p] = d1p + m * w
+                dist2[p] = d2p + m * m * w
+            # Sparse over pixels (a Gaussian covers a fraction of its tiles), dense and
+            # contiguous over channels.
+            col = colors[gid]
+            for p in range(n_pix):
+                w = weight[p]
+                if w != zero:
+                    for k in range(n_ch):
+                        acc[p, k] += w * col[k]
+            pairs += n_active
+            n_active -= int(n_term)
+            if n_active == 0:
+                break
+
+        for p in range(n_pix):
+            ly = p // tw
+            y = y0 + ly
+            x = x0 + p - ly * tw
+            tp = trans[p]
+            for k in range(n_ch):
+                out_render[y, x, k] = acc[p, k] + tp * background[k]
+            out_t_final[y, x] = tp
+            out_normal[y, x, 0] = nx[p]
+            out_normal[y, x, 1] = ny[p]
+            out_normal[y, x, 2] = nz[p]
+            out_depth[y, x] = dep[p]
+            out_median_depth[y, x] = med_t[p]
+            out_distortion[y, x] = dist[p]
+            out_d1[y, x] = dist1[p]
+            out_d2[y, x] = dist2[p]
+            out_last[y, x] = last[p]
+            out_median_pos[y, x] = med_pos[p]
+            out_median[y, x] = med_id[p]
+        out_tile_pairs[tile] = pairs
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def backward_kernel(
+    geom,
+    bounds,
+    opacities,
+    colors,
+    background,
+    rays_x,
+    rays_y,
+    tile_offsets,
+    flatten_ids,
+    width,
+    height,
+    tile_size,
+    consts,
+    t_final,
+    dist_d1,
+    dist_d2,
+    dist_mref,
+    last_ids,
+    median_pos,
+    v_render,
+    v_alpha,
+    v_normal,
+    v_depth,
+    v_median_depth,
+    v_distortion,
+    out_entry_grads,
+):
+    """Back-to-front gradients, one tile per ``prange`` iteration.
+
+    ``v_*`` are the gradients of the raw forward outputs (alpha = 1 - T_final, depth =
+    sum w t, distortion raw). ``out_entry_grads`` [M, 21 + C] (zero-initialised) receives
+    per intersection entry its Gaussian's gradient summed over the tile's pixels.
+    """
+    dtype = geom.dtype
+    half = consts[C_HALF]
+    alpha_max = consts[C_ALPHA_MAX]
+    alpha_min = consts[C_ALPHA_MIN]
+    one = consts[C_ONE]
+    zero = consts[C_ZERO]
+    near = consts[C_NEAR]
+    ndc = consts[C_NDC]
+    eps = consts[C_NORMAL_EPS]
+    two = consts[C_TWO]
+    n_ch = colors.shape[1]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    for tile in prange(tiles_x * tiles_y):
+        ty = tile // tiles_x
+        tx = tile - ty * tiles_x
+        x0 = tx * tile_size
+        y0 = ty * tile_size
+        tw = min(x0 + tile_size, width) - x0
+        th = min(y0 + tile_size, height) - y0
+        n_pix = tw * th
+        start = tile_offsets[tile]
+
+        rx = np.empty(n_pix, dtype)
+        ry = np.empty(n_pix, dtype)
+        _tile_rays(rays_x, rays_y, x0, y0, tw, n_pix, rx, ry)
+        rx_lo, rx_hi = float(rays_x[x0]), float(rays_x[x0 + tw - 1])
+        ry_lo, ry_hi = float(rays_y[y0]), float(rays_y[y0 + th - 1])
+        trans = np.empty(n_pix, dtype)  # transmittance after the current entry
+        extra = np.empty(n_pix, dtype)  # (dL/dA - bg . dL/drender) * T_final
+        s_behind = np.zeros(n_pix, dtype)  # sum over blended entries behind of w dL/dw
+        a_tot = np.empty(n_pix, dtype)
+        d1_tot = np.empty(n_pix, dtype)
+        d2_tot = np.empty(n_pix, dtype)
+        last = np.empty(n_pix, np.int32)
+        mpos = np.empty(n_pix, np.int32)
+        vnx = np.empty(n_pix, dtype)
+        vny = np.empty(n_pix, dtype)
+        vnz = np.empty(n_pix, dtype)
+        vdep = np.empty(n_pix, dtype)
+        vmed = np.empty(n_pix, dtype)
+        vdist = np.empty(n_pix, dtype)
+        dout = np.empty((n_pix, n_ch), dtype)
+        dcol = np.empty(n_ch, dtype)
+        p_alpha = np.empty(n_pix, dtype)
+        p_tb = np.empty(n_pix, dtype)
+        p_w = np.empty(n_pix, dtype)
+        p_gc = np.empty(n_pix, dtype)
+        m_ref = dist_mref[tile]  # the forward's distortion shift (a constant)
+        max_last = 0
+        for p in range(n_pix):
+            ly = p // tw
+            y = y0 + ly
+            x = x0 + p - ly * tw
+            tf = t_final[y, x]
+            trans[p] = tf
+            a_tot[p] = one - tf
+            d1_tot[p] = dist_d1[y, x]
+            d2_tot[p] = dist_d2[y, x]
+            last[p] = last_ids[y, x]
+            mpos[p] = median_pos[y, x]
+            max_last = max(max_last, last_ids[y, x])
+            vnx[p] = v_normal[y, x, 0]
+            vny[p] = v_normal[y, x, 1]
+            vnz[p] = v_normal[y, x, 2]
+            vdep[p] = v_depth[y, x]
+            vmed[p] = v_median_depth[y, x]
+            vdist[p] = v_distortion[y, x]
+            bgdot = zero
+            for k in range(n_ch):
+                d = v_render[y, x, k]
+                dout[p, k] = d
+                bgdot += d * background[k]
+            extra[p] = (v_alpha[y, x] - bgdot) * tf
+
+        for jl in range(max_last - 1, -1, -1):
+            j = start + jl
+            gid = flatten_ids[j]
+            if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
+                continue
+            g = _load(geom, gid)
+            op = opacities[gid]
+            alpha_sum = zero
+            for p in range(n_pix):
+                alpha = _ray_eval(rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one)[
+                    13
+                ]
+                alpha = alpha if jl < last[p] else zero
+                t_before = trans[p] / (one - alpha)
+                p_alpha[p] = alpha
+                p_tb[p] = t_before
+                p_w[p] = alpha * t_before
+                p_gc[p] = zero
+                alpha_sum += alpha  # a float sum: integer reductions stop vectorisation
+            if alpha_sum == zero:
+                continue
+            col = colors[gid]
+            dcol[:] = zero
+            for p in range(n_pix):
+                if p_alpha[p] > zero:
+                    w = p_w[p]
+                    gc = zero
+                    for k in range(n_ch):
+                        d = dout[p, k]
+                        gc += col[k] * d
+                        dcol[k] += w * d
+                    p_gc[p] = gc
+            for k in range(n_ch):
+                out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
+            s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W
+            k00 = k01 = k10 = k11 = k20 = k21 = zero  # K
+            se0 = se1 = se2 = zero  # sum of dL/de (-> u)
+            b0 = b1 = b2 = zero  # B
+            g_o = zero
+            for p in range(n_pix):
+                alpha = p_alpha[p]
+                on = alpha > zero
+                d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, _ = _ray_eval(
+                    rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
+                )
+                n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
+                tb = p_tb[p]
+                w = p_w[p]
+                one_m = one - alpha
+                ts = t if on else one
+                m = ndc * (one - near / ts) - m_ref
+                dm_dt = ndc * near / (ts * ts)
+                at = a_tot[p]
+                dd1 = d1_tot[p]
+                dv_dist = vdist[p]
+                # dL/dw of this pair (normal = -(M r) inv_len).
+                gwt = (
+                    p_gc[p]
+                    - inv_len * (n0 * vnx[p] + n1 * vny[p] + n2 * vnz[p])
+                    + ts * vdep[p]
+                    + (m * m * at - two * m * dd1 + d2_tot[p]) * dv_dist
+                )
+                gwt = gwt if on else zero
+                sb = s_behind[p]
+                d_alpha = tb * gwt + (extra[p] - sb) / one_m
+                v = op * gv
+                d_v = d_alpha if on & (v <= alpha_max) else zero
+                s_behind[p] = sb + w * gwt
+                trans[p] = tb
+                g_o += d_v * gv
+                d_pow = d_v * v
+                d_t = w * (vdep[p] + two * (m * at - dd1) * dm_dt * dv_dist)
+                d_t += vmed[p] if jl + 1 == mpos[p] else zero
+                d_t = d_t if on else zero
+                # normal -> M r: d(-n/len)/dn = -(I - nn^T/len^2)/len
+                wv0 = w * vnx[p]
+                wv1 = w * vny[p]
+                wv2 = w * vnz[p]
+                proj = (n0 * wv0 + n1 * wv1 + n2 * wv2) * inv_len * inv_len
+                dn0 = -inv_len * (wv0 - n0 * proj)
+                dn1 = -inv_len * (wv1 - n1 * proj)
+                dn2 = -inv_len * (wv2 - n2 * proj)
+                d_q = -half * ainv * d_pow
+                d_a = (half * q * d_pow + b * d_t) * ainv * ainv
+                d_b = -ainv * d_t
+                de0 = two * e0 * d_q
+                de1 = two * e1 * d_q
+                de2 = two * e2 * d_q
+                dd0 = two * d0 * d_a + g[0] * dn0 + g[1] * dn1 + g[2] * dn2
+                dd1_ = two * d1 * d_a + g[3] * dn0 + g[4] * dn1 + g[5] * dn2
+                dd2 = two * d2 * d_a + g[6] * dn0 + g[7] * dn1 + g[8] * dn2
+                x_ = rx[p]
+                y_ = ry[p]
+                s00 += dd0 * x_ + d0 * dn0
+                s01 += dd0 * y_ + d0 * dn1
+                s02 += dd0 + d0 * dn2
+                s10 += dd1_ * x_ + d1 * dn0
+                s11 += dd1_ * y_ + d1 * dn1
+                s12 += dd1_ + d1 * dn2
+                s20 += dd2 * x_ + d2 * dn0
+                s21 += dd2 * y_ + d2 * dn1
+                s22 += dd2 + d2 * dn2
+                k00 += de0 * dx
+                k01 += de0 * dy
+                k10 += de1 * dx
+                k11 += de1 * dy
+                k20 += de2 * dx
+                k21 += de2 * dy
+                se0 += de0
+                se1 += de1
+                se2 += de2
+                b0 += d_b * x_
+                b1 += d_b * y_
+                b2 += d_b
+            out_entry_grads[j, 0] = s00
+            out_entry_grads[j, 1] = s01
+            out_entry_grads[j, 2] = s02
+            out_entry_grads[j, 3] = s10
+            out_entry_grads[j, 4] = s11
+            out_entry_grads[j, 5] = s12
+            out_entry_grads[j, 6] = s20
+            out_entry_grads[j, 7] = s21
+            out_entry_grads[j, 8] = s22
+            out_entry_grads[j, 9] = k00
+            out_entry_grads[j, 10] = k01
+            out_entry_grads[j, 11] = k10
+            out_entry_grads[j, 12] = k11
+            out_entry_grads[j, 13] = k20
+            out_entry_grads[j, 14] = k21
+            # e = K (r - u): dL/du = -K^T sum(dL/de)
+            out_entry_grads[j, 15] = -(g[9] * se0 + g[11] * se1 + g[13] * se2)
+            out_entry_grads[j, 16] = -(g[10] * se0 + g[12] * se1 + g[14] * se2)
+            out_entry_grads[j, 17] = b0
+            out_entry_grads[j, 18] = b1
+            out_entry_grads[j, 19] = b2
+            out_entry_grads[j, 20] = g_o
