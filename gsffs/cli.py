@@ -512,5 +512,23 @@ def export_private_cmd(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- demo ----------------------------------------------------------------------------------
+
+
+def _demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="gsffs_demo", help="output folder (default: ./gsffs_demo)")
+    p.add_argument("--quick", action="store_true", help="a smaller, faster run (a smoke test)")
+    p.add_argument("--seed", type=int, default=0, help="scene and training seed")
+    p.add_argument("--quiet", action="store_true")
+
+
+@command("demo", "the whole pipeline on the embedded room scene (no download)", _demo_arguments)
+def demo(args: argparse.Namespace) -> int:
+    from gsffs.demo import run_demo
+
+    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet)
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())

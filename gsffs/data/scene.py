@@ -31,6 +31,9 @@ class DepthSpec:
     paths: list[Path]
     scale: float = 0.001
     invalid: tuple[int, ...] = (0, 65535)
+    # True when depth pixel (x, y) belongs to colour pixel (x, y) (nerfstudio depth maps, the
+    # embedded room); False for raw sensor depth such as 7-Scenes' (another camera).
+    registered: bool = True
 
 
 @dataclass(eq=False)  # arrays inside: compare fields explicitly, not with ==

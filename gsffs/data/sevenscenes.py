@@ -195,7 +195,11 @@ def read_sevenscenes(
                 )
             w2cs[i], cams[i], where[i] = entry[0], get_cam(entry), entry[2]
     have_depth = [p.is_file() for p in depth_paths]
-    depth = DepthSpec(depth_paths, scale=0.001, invalid=(0, 65535)) if any(have_depth) else None
+    depth = (
+        DepthSpec(depth_paths, scale=0.001, invalid=(0, 65535), registered=False)
+        if any(have_depth)
+        else None
+    )
     if depth is None:
         notes.append("no depth maps")
     return build_scene(

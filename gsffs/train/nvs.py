@@ -72,6 +72,10 @@ def render_split(
         if normals is not None:
             _to_png(out_dir / f"{stem}_normal.png", (normals.numpy() + 1) / 2)
             written.append(out_dir / f"{stem}_normal.png")
+        if model.features is not None:
+            from gsffs.train.inspect import save_inspection
+
+            written += save_inspection(model, scene, i, out_dir)
     return written
 
 
@@ -85,10 +89,15 @@ def evaluate_nvs(model: SceneModel, scene: Scene, indices: list[int]) -> dict:
         per_image.append(
             {"name": scene.names[i], "psnr": psnr(pred, target), "ssim": float(ssim(pred, target))}
         )
-    return {
+    report = {
         "num_images": len(per_image),
         "mean_psnr": float(np.mean([r["psnr"] for r in per_image])) if per_image else float("nan"),
         "mean_ssim": float(np.mean([r["ssim"] for r in per_image])) if per_image else float("nan"),
         "lpips": None,  # no LPIPS weights can be downloaded here; see the issue note
         "images": per_image,
     }
+    if model.features is not None:
+        from gsffs.train.inspect import agreement
+
+        report["feature_agreement"] = agreement(model, scene, indices)
+    return report

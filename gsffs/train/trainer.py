@@ -29,6 +29,7 @@ import torch
 from gsffs.atomic import write_text_atomic
 from gsffs.configs import to_dict
 from gsffs.data import Scene
+from gsffs.data.depth_points import points_from_depth
 from gsffs.data.triangulate import ensure_points
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
@@ -151,9 +152,13 @@ class Trainer:
     # ---- setup ----------------------------------------------------------------------------
     def init_model(self) -> None:
         scene = self.scene
+        if (scene.points is None or len(scene.points) == 0) and scene.depth is not None:
+            if scene.depth.registered:  # RGB-D: back-projected depth beats sparse SfM
+                pts, cols = points_from_depth(scene, self.indices, seed=self.cfg.seed)
+                scene = scene.with_points(pts, cols, points_from="depth")
         if scene.points is None or len(scene.points) == 0:
             scene = ensure_points(scene, self.run_dir / "sfm")
-            self.scene = scene
+        self.scene = scene
         if scene.points is None or len(scene.points) == 0:
             raise InputError(
                 "the scene has no SfM points and none could be triangulated from its images",

@@ -1,0 +1,164 @@
+"""`gsffs demo`: the whole pipeline on the embedded room scene, in one command.
+
+1. generate the room (RGB + metric depth along a camera loop; queries between mapping views);
+2. train the cpu profile end to end (geometry phase, then the joint feature phase);
+3. export the private scene (geometry + labels only);
+4. localize every query from retrieval with GSFFs-PR Feature and GSFFs-PR Privacy;
+5. evaluate against the ground truth, print a results table, and write renders, plots and
+   the pose files to the output folder.
+
+``--quick`` is the same pipeline on a smaller room with fewer iterations (the test suite runs
+it); its numbers are a smoke test, not a benchmark.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from gsffs.atomic import write_json_atomic, write_text_atomic
+from gsffs.configs import apply_overrides
+from gsffs.data import load_scene
+from gsffs.data.synthetic_room import RoomConfig, generate_room
+from gsffs.geometry import write_poses
+from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
+from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses, localize_queries
+from gsffs.localize.private_scene import PrivateScene, export_private
+from gsffs.model.scene_file import load_scene_model
+from gsffs.train.config import profile
+from gsffs.train.nvs import render_split
+from gsffs.train.trainer import Trainer
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    room: RoomConfig
+    train: dict  # overrides of the cpu profile
+    localize: dict  # overrides of the cpu localization profile
+
+
+FULL = DemoPlan(
+    RoomConfig(width=160, height=120, n_views=48),
+    {
+        "geometry.iterations": 1500,
+        "total_iterations": 2100,
+        "geometry.render_mode": "ewa",
+        "features.coarse_resolution": 128,
+        "features.fine_resolution": 256,
+        "checkpoint_interval": 250,
+        "preview_interval": 500,
+    },
+    {},
+)
+QUICK = DemoPlan(
+    RoomConfig(width=96, height=72, n_views=24),
+    {
+        "geometry.iterations": 400,
+        "total_iterations": 520,
+        "geometry.render_mode": "ewa",
+        "geometry.downscale_until": 100,
+        "geometry.densify_from": 50,
+        "geometry.densify_interval": 50,
+        "geometry.densify_interval_late": 50,
+        "geometry.densify_late_from": 200,
+        "geometry.densify_until": 350,
+        "geometry.opacity_reset_interval": 10_000,
+        "geometry.sh_degree_interval": 100,
+        "features.coarse_resolution": 64,
+        "features.fine_resolution": 128,
+        "features.num_pairs": 512,
+        "checkpoint_interval": 200,
+        "preview_interval": 0,
+    },
+    {"coarse_steps": 30, "fine_steps": 60},
+)
+
+
+def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True) -> dict:
+    """Run the demo into ``out``; returns the results (also written to out/results.json)."""
+    plan = QUICK if quick else FULL
+    out = Path(out)
+    t_start = time.perf_counter()
+    say = print if progress else (lambda *a, **k: None)
+
+    scene_dir = out / "scene"
+    if not (scene_dir / "transforms.json").is_file():
+        say(f"[demo] 1/5 generating the room scene -> {scene_dir}")
+        generate_room(scene_dir, dataclasses.replace(plan.room, seed=seed), progress=progress)
+    scene = load_scene(scene_dir)
+
+    say("[demo] 2/5 training (geometry phase, then the joint feature phase)")
+    cfg = apply_overrides(profile("cpu"), {**plan.train, "seed": seed})
+    run_dir = out / "run"
+    t0 = time.perf_counter()
+    Trainer(scene, cfg, run_dir).train(resume=True, progress=progress)
+    train_s = time.perf_counter() - t0
+    model = load_scene_model(run_dir)
+
+    say("[demo] 3/5 exporting the private scene")
+    private_path = out / "private_scene.safetensors"
+    storage = export_private(model, private_path)
+    private = PrivateScene.load(private_path)
+
+    say("[demo] 4/5 localizing the queries (retrieval, then refinement)")
+    queries = scene.split("query")
+    loc_cfg = apply_overrides(dataclasses.replace(LOCALIZE_PROFILES["cpu"]), plan.localize)
+    truth = {scene.names[i]: scene.w2c[i] for i in queries}
+    distance = scene.scale_facts()["median_camera_distance"]
+    reports, timings = {}, {}
+    starts = None
+    for mode, rep in (("feature", model), ("privacy", private)):
+        localizer = Localizer(rep, scene, mode, loc_cfg)
+        if starts is None:
+            starts = initial_poses(localizer, queries)
+            init = {scene.names[i]: starts[i][0] for i in queries}
+            write_poses(out / "poses_retrieval.txt", init)
+            reports["retrieval"] = evaluate_poses(init, truth, True, distance)
+        poses, records = localize_queries(localizer, queries, starts, progress=progress)
+        write_poses(out / f"poses_{mode}.txt", poses)
+        write_json_atomic(out / f"poses_{mode}.json", {"mode": mode, "queries": records})
+        name = "GSFFs-PR Feature" if mode == "feature" else "GSFFs-PR Privacy"
+        reports[name] = evaluate_poses(poses, truth, True, distance)
+        timings[name] = sum(r["seconds"] for r in records) / max(len(records), 1)
+
+    say("[demo] 5/5 writing renders, plots and the report")
+    render_split(model, scene, queries[:2], out / "renders")  # RGB, depth, feature strips
+    plot_cumulative(reports, out / "errors.png")
+    table = markdown_table(reports)
+    mib = 1024 * 1024
+    lines = [
+        table,
+        "",
+        "| method | seconds per query |",
+        "| --- | --- |",
+        *[f"| {k} | {v:.1f} |" for k, v in timings.items()],
+        "",
+        f"model sizes: full scene {storage['full_scene_bytes'] / mib:.2f} MiB; private scene "
+        f"{storage['private_scene_bytes'] / mib:.2f} MiB (geometry + labels "
+        f"{storage['private_geometry_and_labels_bytes'] / mib:.2f} MiB, query-side encoders "
+        f"{storage['encoder_bytes'] / mib:.2f} MiB); {storage['num_gaussians']} Gaussians",
+        f"training: {train_s:.0f} s; total: {time.perf_counter() - t_start:.0f} s",
+    ]
+    text = "\n".join(lines)
+    write_text_atomic(out / "results.md", text + "\n")
+    results = {
+        "quick": quick,
+        "reports": {
+            k: {kk: vv for kk, vv in v.items() if kk != "per_query"} for k, v in reports.items()
+        },
+        "seconds_per_query": timings,
+        "storage": storage,
+        "train_seconds": train_s,
+        "total_seconds": time.perf_counter() - t_start,
+    }
+    write_json_atomic(out / "results.json", results)
+    say("")
+    say(text)
+    say(
+        f"\n[demo] outputs in {out}: results.md, results.json, errors.png, poses_*.txt, "
+        "renders/, run/"
+    )
+    return json.loads(json.dumps(results, default=str))
