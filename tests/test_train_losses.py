@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from gsffs.train.losses import photometric_loss, psnr, ssim, ssim_map
@@ -43,3 +45,19 @@ def test_photometric_loss_l1_part_and_mask():
 def test_psnr():
     target = torch.zeros(4, 4, 3)
     assert abs(psnr(torch.full((4, 4, 3), 0.1), target) - 20.0) < 1e-4
+
+
+def test_depth_to_normal_of_a_tilted_plane():
+    from gsffs.train.losses import depth_to_normal
+
+    # Plane n.X = d with n = (0, sin a, -cos a) (tilted about x, facing the camera).
+    a = 0.4
+    n = torch.tensor([0.0, math.sin(a), -math.cos(a)], dtype=torch.float64)
+    d = -2.0
+    fx = fy = 50.0
+    cx, cy = 20.3, 15.1
+    ys, xs = torch.meshgrid(torch.arange(30.0) + 0.5, torch.arange(40.0) + 0.5, indexing="ij")
+    rays = torch.stack([(xs - cx) / fx, (ys - cy) / fy, torch.ones_like(xs)], -1).double()
+    depth = d / (rays @ n)  # z where the ray meets the plane (ray z = 1)
+    normals = depth_to_normal(depth, fx, fy, cx, cy)
+    assert torch.allclose(normals[5:-5, 5:-5], n.expand(20, 30, 3), atol=1e-6)

@@ -24,7 +24,8 @@ from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.geometry.se3 import se3_exp
 from gsffs.render.binning import bin_gaussians
-from gsffs.render.projection import project_gaussians
+from gsffs.render.gof import GOF_NEAR, gof_ray_params, rasterize_gof, rasterize_gof_reference
+from gsffs.render.projection import apply_3d_filter, project_gaussians
 from gsffs.render.rasterize_pixels import rasterize_to_pixels
 from gsffs.render.reference import rasterize_to_pixels_reference
 
@@ -229,8 +230,13 @@ def rasterize(
     antialiased: bool = False,
     backend: str = "auto",
     n_threads: int | None = None,
+    mode: str = "ewa",
 ) -> RenderOutput:
     """Render N Gaussians' [N, C] ``channels`` from a world-to-camera ``viewmat`` [4, 4].
+
+    ``mode``: "ewa" (3DGS splatting of the projected 2D Gaussian) or "gof" (the GoF
+    ray-Gaussian evaluation, gsffs.render.gof; adds ``extras["normals"]`` [H, W, 3] in the
+    camera frame (not normalised) and ``extras["distortion"]`` [H, W]; culls z <= 0.2 as GoF).
 
     means [N, 3], quats [N, 4] (w, x, y, z; normalised here), scales [N, 3] (linear, > 0),
     opacities [N] in [0, 1], channels [N, C] (any C), background [C] or None (zeros);
@@ -242,6 +248,8 @@ def rasterize(
     """
     if backend not in BACKENDS:
         raise InputError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if mode not in ("ewa", "gof"):
+        raise InputError(f"mode: expected 'ewa' or 'gof', got {mode!r}")
     fx, fy, cx, cy, width, height = _intrinsics(camera)
     if isinstance(viewmat, np.ndarray) and isinstance(means, torch.Tensor):
         viewmat = torch.as_tensor(viewmat, dtype=means.dtype, device=means.device)
@@ -250,6 +258,8 @@ def rasterize(
         raise InputError(f"near/far: need 0 < near < far, got near={near}, far={far}")
     if backend == "auto":
         backend = "gsplat" if means.is_cuda else "numba"
+    if backend == "gsplat" and mode == "gof":
+        raise InputError("mode 'gof' has no gsplat kernel; use backend='numba' or 'reference'")
     if backend == "gsplat":
         from gsffs.render.gsplat_backend import rasterize_gsplat
 
@@ -269,6 +279,22 @@ def rasterize(
         )
     if means.device.type != "cpu":
         raise InputError(f"backend {backend!r} runs on the CPU; tensors are on {means.device}")
+    if mode == "gof":
+        return _rasterize_gof(
+            means,
+            quats,
+            scales,
+            opacities,
+            channels,
+            viewmat,
+            (fx, fy, cx, cy, width, height),
+            background,
+            max(near, GOF_NEAR),
+            far,
+            filter_3d,
+            backend,
+            n_threads,
+        )
 
     proj = project_gaussians(
         means,
@@ -347,6 +373,68 @@ def rasterize(
         width=width,
         height=height,
         backend=backend,
+    )
+
+
+def _rasterize_gof(
+    means,
+    quats,
+    scales,
+    opacities,
+    channels,
+    viewmat,
+    intrinsics,
+    background,
+    near,
+    far,
+    filter_3d,
+    backend,
+    n_threads,
+) -> RenderOutput:
+    """The GoF mode: EWA projection for tile binning, ray-Gaussian kernels for the pixels."""
+    fx, fy, cx, cy, width, height = intrinsics
+    if filter_3d is not None:
+        scales, opacities = apply_3d_filter(scales, opacities, filter_3d)
+    proj = project_gaussians(
+        means, quats, scales, opacities, viewmat, fx, fy, cx, cy, width, height, near=near, far=far
+    )
+    if proj.means2d.requires_grad:
+        proj.means2d.retain_grad()
+    tile_offsets, flatten_ids = bin_gaussians(
+        proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE
+    )
+    params = gof_ray_params(means, quats, scales, viewmat)
+    # Columns 15-16 hold the centre's ray (mu_x / mu_z, mu_y / mu_z): take them from the 2D
+    # means, the same function of the Gaussian, so that means2d.grad is the view-space
+    # gradient densification needs (GoF computes that statistic on the side).
+    f = params.new_tensor([fx, fy])
+    c = params.new_tensor([cx, cy])
+    params = torch.cat([params[:, :15], (proj.means2d - c) / f, params[:, 17:]], 1)
+    stats: dict = {}
+    args = (params, opacities, channels, tile_offsets, flatten_ids, width, height, fx, fy, cx, cy)
+    kwargs = dict(tile_size=TILE_SIZE, background=background, near=near, far=far)
+    if backend == "reference":
+        maps = rasterize_gof_reference(*args, **kwargs)
+    else:
+        maps = rasterize_gof(*args, **kwargs, n_threads=n_threads, stats=stats)
+    return RenderOutput(
+        render=maps.render,
+        alpha=maps.alpha,
+        depth=maps.depth,
+        median_depth=maps.median_depth,
+        means2d=proj.means2d,
+        radii=proj.radii,
+        visible=proj.radii > 0,
+        depths=proj.depths,
+        conics=proj.conics,
+        opacities=opacities,
+        median_ids=maps.median_ids,
+        n_pairs=stats.get("pairs"),
+        n_intersections=int(flatten_ids.numel()),
+        width=width,
+        height=height,
+        backend=backend,
+        extras={"normals": maps.normal, "distortion": maps.distortion},
     )
 
 

@@ -106,11 +106,20 @@ class JointStep:
         camera: PinholeCamera,
         filter_3d,
         n_threads,
+        mode: str = "ewa",
     ) -> Rendered:
+        """The full-resolution pass in ``mode`` (GoF for training), the coarse grid in EWA
+        (its maps only feed the feature losses)."""
         args = (model.means, model.unit_quats, model.scales, model.opacities)
         chans = [rgb] + (list(per_g["fine"]) if "fine" in per_g else [])
         full = rasterize(
-            *args, torch.cat(chans, 1), pose, camera, filter_3d=filter_3d, n_threads=n_threads
+            *args,
+            torch.cat(chans, 1),
+            pose,
+            camera,
+            filter_3d=filter_3d,
+            n_threads=n_threads,
+            mode=mode,
         )
         coarse = None
         if "coarse" in per_g:
@@ -160,7 +169,9 @@ class JointStep:
             cfg.mvr_max_translation * self.scene_distance,
             self.generator,
         ).to(pose.dtype)
-        rendered_b = self.render(model, rgb, per_g, pose_b, camera, filter_3d, n_threads)
+        rendered_b = self.render(
+            model, rgb, per_g, pose_b, camera, filter_3d, n_threads
+        )  # EWA: faster
         image_b = rendered_b.full.render[..., :3].detach().clamp(0, 1)
         maps_b = self.level_maps(rendered_b, self.encode(image_b))
         out = {}

@@ -172,3 +172,39 @@ def segmentation_ce(
     total = scores3d.sum(dim=1, keepdim=True).clamp(min=min_prob)
     p3 = (scores3d.gather(1, idx) / total).clamp(min=min_prob)
     return -(lp2 + p3.log()).mean()
+
+
+# ---- GoF geometry regularisers -------------------------------------------------------------
+
+
+def depth_to_normal(
+    depth: torch.Tensor, fx: float, fy: float, cx: float, cy: float
+) -> torch.Tensor:
+    """Normals [H, W, 3] (camera frame, facing the camera) of the surface a depth map [H, W]
+    describes: cross product of central differences of the back-projected points.
+    Border pixels copy their neighbours'."""
+    h, w = depth.shape
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=depth.dtype) + 0.5,
+        torch.arange(w, dtype=depth.dtype) + 0.5,
+        indexing="ij",
+    )
+    pts = torch.stack([(xs - cx) / fx * depth, (ys - cy) / fy * depth, depth], -1)
+    dx = pts[1:-1, 2:] - pts[1:-1, :-2]
+    dy = pts[2:, 1:-1] - pts[:-2, 1:-1]
+    n = -torch.nn.functional.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
+    return torch.nn.functional.pad(n.permute(2, 0, 1), (1, 1, 1, 1), mode="replicate").permute(
+        1, 2, 0
+    )
+
+
+def depth_normal_loss(
+    normals: torch.Tensor, median_depth: torch.Tensor, camera, alpha: torch.Tensor
+) -> torch.Tensor:
+    """GoF's depth-normal consistency: mean of 1 - <n_rendered, n_from_depth> where opaque."""
+    n_render = torch.nn.functional.normalize(normals, dim=-1)
+    n_depth = depth_to_normal(median_depth, camera.fx, camera.fy, camera.cx, camera.cy)
+    valid = (alpha.detach() > 0.5) & (median_depth.detach() > 0)
+    if not valid.any():
+        return normals.sum() * 0.0
+    return (1 - (n_render * n_depth).sum(-1))[valid].mean()

@@ -40,7 +40,7 @@ from gsffs.model.gaussians import GaussianModel, load_checkpoint, save_checkpoin
 from gsffs.render import rasterize
 from gsffs.train.config import TrainConfig
 from gsffs.train.features import JointStep
-from gsffs.train.losses import photometric_loss, psnr
+from gsffs.train.losses import depth_normal_loss, photometric_loss, psnr
 
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
 
@@ -301,7 +301,14 @@ class Trainer:
         if self.joint is not None:
             per_g = self.joint.per_gaussian(self.model)
             rendered = self.joint.render(
-                self.model, colors, per_g, view.w2c, view.camera, self.filter_3d, n_threads
+                self.model,
+                colors,
+                per_g,
+                view.w2c,
+                view.camera,
+                self.filter_3d,
+                n_threads,
+                g.render_mode,
             )
             out = rendered.full
         else:
@@ -317,6 +324,13 @@ class Trainer:
                 d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
                 loss = loss + g.lambda_depth * d_loss
                 terms["depth"] = float(d_loss.detach())
+        if "distortion" in out.extras and it >= g.regularize_from:
+            dist = out.extras["distortion"].mean()
+            normal = depth_normal_loss(
+                out.extras["normals"], out.median_depth, view.camera, out.alpha
+            )
+            loss = loss + g.lambda_distortion * dist + g.lambda_normal * normal
+            terms["distortion"], terms["normal"] = float(dist.detach()), float(normal.detach())
         if self.joint is not None:
             f = self.cfg.features
             maps = self.joint.level_maps(rendered, self.joint.encode(view.image))
