@@ -172,15 +172,17 @@ class Localizer:
             out.append(Level(lv, obj, *steps[lv]))
         return out
 
-    def localize(
-        self, i: int, starts: list[np.ndarray], on_step=None
-    ) -> tuple[RefineResult, dict]:
+    def localize(self, i: int, starts: list[np.ndarray], on_step=None) -> tuple[RefineResult, dict]:
         """Refine each start for query image i; the best result and its timing record."""
         image = self.scene.load_image(i)
         t0 = time.perf_counter()
         results = [
             refine_pose(
-                w2c, self.levels(i, image, w2c), self.distance, self.bounds, self.cfg.patience,
+                w2c,
+                self.levels(i, image, w2c),
+                self.distance,
+                self.bounds,
+                self.cfg.patience,
                 on_step,
             )
             for w2c in starts
