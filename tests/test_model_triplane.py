@@ -1,10 +1,13 @@
 """Triplane feature field: kernel encoding vs a loop reference, scale awareness, centre mode,
-gradients, total variation, checkpoints and the 100k / R=1024 budget."""
+gradients, total variation, checkpoints, the numba backend vs the grid_sample reference
+(values, gradients, gradcheck, thread-count independence, empty input) and the 100k / R=1024
+budget."""
 
 from __future__ import annotations
 
 import time
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -12,7 +15,7 @@ import torch
 from gsffs.errors import InputError
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.model.gaussians import GaussianModel
-from gsffs.model.triplane import PLANE_AXES, SceneBox, TriplaneField
+from gsffs.model.triplane import PLANE_AXES, SceneBox, TriplaneField, sample_planes
 
 UNIT_BOX = SceneBox(torch.zeros(3), torch.ones(3))
 
@@ -205,6 +208,20 @@ def test_total_variation():
     assert field.planes.grad is not None
 
 
+def test_total_variation_numba_matches_torch():
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        field = _field(r=9, d=3, seed=4).to(dtype)
+        vals, grads = [], []
+        for backend in ("numba", "torch"):
+            field.zero_grad(set_to_none=True)
+            tv = field.total_variation(backend=backend)
+            (3.0 * tv).backward()
+            vals.append(float(tv.detach()))
+            grads.append(field.planes.grad.clone())
+        assert vals[0] == pytest.approx(vals[1], rel=tol)
+        assert float((grads[0] - grads[1]).abs().max()) <= tol * float(grads[1].abs().max())
+
+
 def test_scene_box_is_robust_and_round_trips():
     gen = torch.Generator().manual_seed(0)
     pts = torch.rand(10000, 3, generator=gen) * torch.tensor([4.0, 2.0, 0.0]) + 1.0
@@ -274,6 +291,112 @@ def test_chunking_does_not_change_results():
     assert torch.allclose(field.query_points(many[0]), torch.cat(halves), atol=1e-12)
 
 
+def _mixed_gaussians(field: TriplaneField, n: int, seed: int):
+    """Random Gaussians in world coordinates: most inside the box, some far outside (border
+    clamp), some tiny ones centred on texel corners (samples exactly on texel edges)."""
+    means, scales, quats = _random_gaussians(n, seed=seed, log_scale=-2.5, spread=1.0)
+    means[: n // 5] *= 1.6  # ~half of these leave the box on some axis
+    r = field.resolution
+    corners = torch.randint(1, r - 1, (n // 5, 3), generator=torch.Generator().manual_seed(seed))
+    means[-(n // 5) :] = corners.double() * (2.0 / r) - 1.0  # texel corners (exact, R = 2^k)
+    scales[-(n // 5) :] = 1e-9
+    box = field.box
+    means = means * box.half_size + box.centre
+    return means, scales * box.half_size.min(), quats
+
+
+def _losses_and_grads(field, means, scales, quats, mode, backend):
+    m, s, q = (t.detach().clone().requires_grad_() for t in (means, scales, quats))
+    field.zero_grad(set_to_none=True)
+    g = field(m, (s, q), mode=mode, backend=backend)
+    proj = torch.randn(g.shape, generator=torch.Generator().manual_seed(1), dtype=g.dtype)
+    (g * proj).sum().backward()
+    return g.detach(), field.planes.grad.clone(), m.grad, s.grad, q.grad
+
+
+@pytest.mark.parametrize("mode", ["kernel", "center"])
+@pytest.mark.parametrize("resolution", [32, 13])
+def test_numba_backend_matches_grid_sample_reference(mode, resolution):
+    box = SceneBox(torch.tensor([0.5, -1.0, 2.0]), torch.tensor([1.5, 2.0, 1.0]))
+    field = TriplaneField(box, resolution=resolution, dim=16)  # float32, the fast path
+    means, scales, quats = _mixed_gaussians(field, 400, seed=3)
+    means, scales, quats = means.float(), scales.float(), quats.float()
+    got = _losses_and_grads(field, means, scales, quats, mode, "numba")
+    ref = _losses_and_grads(field, means, scales, quats, mode, "torch")
+    assert torch.allclose(got[0], ref[0], atol=1e-5, rtol=0)
+    for name, a, b in zip(("planes", "means", "scales", "quats"), got[1:], ref[1:], strict=True):
+        if mode == "center" and name in ("scales", "quats"):
+            assert a is None and b is None
+            continue
+        scale = float(b.abs().max())
+        assert scale > 0, name
+        assert float((a - b).abs().max()) <= 1e-4 * scale, (name, float((a - b).abs().max()))
+
+
+def test_numba_sample_gradcheck_float64():
+    gen = torch.Generator().manual_seed(0)
+    planes = torch.randn(3, 6, 6, 3, generator=gen, dtype=torch.float64).requires_grad_()
+    uv = (torch.rand(4, 3, 5, 2, generator=gen, dtype=torch.float64) * 2.6 - 1.3).requires_grad_()
+    weights = torch.rand(5, generator=gen, dtype=torch.float64)
+    for n_bands in (1, 3):
+        assert torch.autograd.gradcheck(
+            lambda p, u, nb=n_bands: sample_planes(p, u, weights, nb),
+            (planes, uv),
+            eps=1e-6,
+            atol=1e-7,
+            rtol=1e-5,
+        )
+
+
+def test_numba_results_do_not_depend_on_threads_or_bands():
+    field = TriplaneField(UNIT_BOX, resolution=64, dim=16)
+    means, scales, quats = _mixed_gaussians(field, 3000, seed=5)
+    means, scales, quats = means.float(), scales.float(), quats.float()
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = _losses_and_grads(field, means, scales, quats, "kernel", "numba")
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        two = _losses_and_grads(field, means, scales, quats, "kernel", "numba")
+        field.n_bands = 5
+        bands = _losses_and_grads(field, means, scales, quats, "kernel", "numba")
+    finally:
+        numba.set_num_threads(old)
+    for a, b, c in zip(one, two, bands, strict=True):
+        assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def test_numba_empty_input_and_backend_selection():
+    field = TriplaneField(UNIT_BOX, resolution=8, dim=4)
+    assert field.backend == "auto" and field._use_numba(None) and not field._use_numba("torch")
+    means = torch.zeros(0, 3, requires_grad=True)
+    scales, quats = torch.ones(0, 3, requires_grad=True), torch.ones(0, 4, requires_grad=True)
+    for mode in ("kernel", "center"):
+        g = field(means, (scales, quats), mode=mode)
+        assert g.shape == (0, 4)
+        g.sum().backward()
+        assert torch.equal(field.planes.grad, torch.zeros_like(field.planes))
+        assert field(means, (scales, quats), mode=mode, backend="torch").shape == (0, 4)
+    with pytest.raises(ValueError):
+        TriplaneField(UNIT_BOX, resolution=8, backend="cuda")
+    with pytest.raises(ValueError):
+        field(means, (scales, quats), backend="bogus")
+
+
+def test_planes_stay_channels_last_and_checkpoints_stay_dense():
+    field = TriplaneField(UNIT_BOX, resolution=8, dim=4).double()
+    assert field.planes.shape == (3, 4, 8, 8) and field.planes.dtype == torch.float64
+    assert field.planes.is_contiguous(memory_format=torch.channels_last)
+    t = field.tensors()
+    assert t["triplane.planes"].is_contiguous() and t["triplane.planes"].shape == (3, 4, 8, 8)
+    back = TriplaneField.from_tensors({k: v.float() for k, v in t.items()})
+    assert back.planes.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(back.planes.double(), field.planes)
+    # The numba gradient arrives in the parameter's layout (AccumulateGrad takes it as is).
+    back(torch.zeros(2, 3), mode="center").sum().backward()
+    assert back.planes.grad.is_contiguous(memory_format=torch.channels_last)
+
+
 @pytest.mark.slow
 def test_100k_gaussians_at_r1024_forward_backward_budget():
     torch.manual_seed(0)
@@ -293,5 +416,6 @@ def test_100k_gaussians_at_r1024_forward_backward_budget():
     assert g.shape == (n, 16)
     assert torch.isfinite(means.grad).all() and torch.isfinite(quats.grad).all()
     assert field.planes.grad.abs().sum() > 0
-    # ~5 s on an idle 2-core machine; the bound leaves room for a shared, loaded one.
-    assert t2 - t0 < 60.0
+    # numba backend: well under 1 s on an idle 2-core machine (grid_sample: ~10-25 s); the
+    # bound leaves room for a shared, loaded one.
+    assert t2 - t0 < 10.0

@@ -12,15 +12,31 @@ take the 2D centre and the 2x2 block of S (orthographic projection), place a 5x5
 (= the Gaussian kernel at that grid point, since the grid is in units of sigma) normalised to
 sum 1, and sum the three per-plane features (appendix A.3 says summed; section 3.1 says
 averaged: that is the same up to a factor 3, which the learned planes absorb).
+
+Backends: ``"numba"`` (CPU; default there) runs the lookups in the kernels of
+``_triplane_kernels`` through :class:`TriplaneSample` (race-free, no atomics; ~10-30x faster
+than grid_sample on CPU, whose backward scatters with atomics); ``"torch"`` is the
+``F.grid_sample`` reference (default on CUDA). Both compute the same function; the sample
+positions and kernel weights are built by the same torch code, so gradients reach means,
+covariances / scales / quaternions through autograd in both.
+
+Parameter layout: ``planes`` has the logical shape [3, D, R, R] (what ``grid_sample`` and
+checkpoints use) but is stored channels-last (``torch.channels_last``: physically
+[3, R, R, D]), so ``planes.permute(0, 2, 3, 1)`` is the kernels' contiguous [3, R, R, D]
+without a copy and a texel's D-vector is one cache line for D=16 float32. Checkpoints
+(:meth:`TriplaneField.tensors`) hold the ordinary contiguous [3, D, R, R] tensor, as before.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from gsffs.errors import InputError
 from gsffs.geometry.so3 import quat_to_matrix
+from gsffs.model import _triplane_kernels as _k
 
 # (axis for the plane's column coordinate, axis for its row coordinate) per plane.
 PLANE_AXES: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))
@@ -157,6 +173,96 @@ def _sqrtm_axes(sxx: torch.Tensor, sxy: torch.Tensor, syy: torch.Tensor) -> torc
     )
 
 
+MORTON_BITS = 8  # per axis, for the kernels' per-plane visiting order (256 x 256 cells)
+BACKENDS: tuple[str, ...] = ("auto", "numba", "torch")
+
+
+class TriplaneSample(torch.autograd.Function):
+    """g [N, D] = sum_p sum_k weights[k] bilinear(planes[p], uv[n, p, k]) on CPU (numba).
+
+    ``planes`` [3, R, R, D] channels-last, ``uv`` [N, 3, K, 2] normalised (column, row)
+    positions with grid_sample(align_corners=False, padding_mode="border") semantics,
+    ``weights`` [K] constants (no gradient), ``n_bands`` row bands per plane for the
+    race-free parallel plane-gradient (tasks = 3 * n_bands). float32 or float64, the dtype
+    of ``planes`` (``uv`` and ``weights`` must match it). Gradients: planes and uv.
+    """
+
+    @staticmethod
+    def forward(ctx, planes, uv, weights, n_bands):  # noqa: D102
+        if planes.device.type != "cpu" or uv.device.type != "cpu":
+            raise InputError("the numba triplane backend needs CPU tensors")
+        if planes.ndim != 4 or planes.shape[0] != 3 or planes.shape[1] != planes.shape[2]:
+            raise InputError(f"planes must be [3, R, R, D], got {tuple(planes.shape)}")
+        if uv.ndim != 4 or uv.shape[1] != 3 or uv.shape[3] != 2:
+            raise InputError(f"uv must be [N, 3, K, 2], got {tuple(uv.shape)}")
+        if planes.dtype not in (torch.float32, torch.float64) or uv.dtype != planes.dtype:
+            raise InputError(f"need float32/float64 planes and uv alike, got {planes.dtype}")
+        if weights.shape != (uv.shape[2],) or weights.dtype != planes.dtype:
+            raise InputError(f"weights must be [{uv.shape[2]}] {planes.dtype}")
+        planes_c = planes.detach().contiguous()
+        uv_c = uv.detach().contiguous()
+        w = weights.detach().contiguous().numpy()
+        res = planes.shape[1]
+        pl, u = planes_c.numpy(), uv_c.numpy()
+        orders, edges = _k.plane_orders(u, MORTON_BITS, res, int(n_bands))
+        consts = _k.make_consts(pl.dtype, res)
+        out = np.empty((uv.shape[0], planes.shape[3]), dtype=pl.dtype)
+        _k.sample_forward(pl, u, w, orders, consts, out)
+        ctx.save_for_backward(planes_c, uv_c, weights)
+        ctx.kernel_state = (orders, edges, consts)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # noqa: D102
+        planes, uv, weights = ctx.saved_tensors
+        orders, edges, consts = ctx.kernel_state
+        go = grad_out.to(planes.dtype).contiguous().numpy()
+        w = weights.detach().contiguous().numpy()
+        u = uv.numpy()
+        grad_planes = grad_uv = None
+        if ctx.needs_input_grad[0]:
+            grad_planes = torch.empty(planes.shape, dtype=planes.dtype)
+            _k.sample_backward_planes(u, w, orders, consts, go, edges, grad_planes.numpy())
+        if ctx.needs_input_grad[1]:
+            grad_uv = torch.empty(uv.shape, dtype=uv.dtype)
+            _k.sample_backward_uv(planes.numpy(), u, w, orders, consts, go, grad_uv.numpy())
+        return grad_planes, grad_uv, None, None
+
+
+class _TotalVariation(torch.autograd.Function):
+    """0.5 (mean row-diff^2 + mean col-diff^2) of planes [3, R, R, D] (numba, CPU)."""
+
+    @staticmethod
+    def forward(ctx, planes):  # noqa: D102
+        pc = planes.detach().contiguous()
+        _, n_r, n_c, n_d = pc.shape
+        rows, cols = _k.tv_forward(pc.numpy())
+        n_rows, n_cols = 3 * max(n_r - 1, 0) * n_c * n_d, 3 * n_r * max(n_c - 1, 0) * n_d
+        ctx.save_for_backward(pc)
+        ctx.counts = (n_rows, n_cols)
+        return planes.new_tensor(0.5 * (rows / n_rows + cols / n_cols))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):  # noqa: D102
+        (pc,) = ctx.saved_tensors
+        n_rows, n_cols = ctx.counts
+        g = float(grad)
+        scales = np.array([0.5 * g / n_rows, 0.5 * g / n_cols, 0.0], dtype=pc.numpy().dtype)
+        out = torch.empty_like(pc)
+        _k.tv_backward(pc.numpy(), scales, out.numpy())
+        return out
+
+
+def sample_planes(
+    planes_cl: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, n_bands: int = 2
+) -> torch.Tensor:
+    """Differentiable numba lookup: planes [3, R, R, D], uv [N, 3, K, 2], weights [K] ->
+    [N, D] (see :class:`TriplaneSample`)."""
+    return TriplaneSample.apply(planes_cl, uv, weights, n_bands)
+
+
 def _spread_bits(v: torch.Tensor) -> torch.Tensor:
     """10-bit integers -> bits spread to every third position (Morton interleave)."""
     out = torch.zeros_like(v)
@@ -178,6 +284,13 @@ class TriplaneField(torch.nn.Module):
     ``axes`` picks the grid orientation of the kernel encoding: "principal" (paper, default)
     or "sqrtm" (symmetric square root: same Mahalanobis positions up to a rotation of the
     grid, smooth in the covariance; an option for when the isotropic jumps hurt training).
+
+    ``backend``: "auto" (numba kernels for CPU planes, grid_sample otherwise), "numba" or
+    "torch"; ``forward`` / ``query_points`` take a per-call override. ``n_bands``: row bands
+    per plane of the numba plane-gradient (3 * n_bands parallel tasks). ``chunk_size`` bounds
+    the memory of the torch path only (the numba path holds [N, 3, 25, 2] positions, 600 bytes
+    per Gaussian in float32, and must not chunk: every chunk's backward would make a dense
+    plane gradient). ``planes`` is stored channels-last (see the module docstring).
     """
 
     def __init__(
@@ -189,12 +302,20 @@ class TriplaneField(torch.nn.Module):
         axes: str = "principal",
         chunk_size: int = 65536,
         generator: torch.Generator | None = None,
+        backend: str = "auto",
+        n_bands: int = 2,
     ) -> None:
         super().__init__()
         if resolution < 2 or dim < 1:
             raise ValueError(f"need resolution >= 2 and dim >= 1, got {resolution}, {dim}")
         if axes not in ("principal", "sqrtm"):
             raise ValueError(f"axes must be 'principal' or 'sqrtm', got {axes!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if n_bands < 1:
+            raise ValueError(f"n_bands must be >= 1, got {n_bands}")
+        self.backend = backend
+        self.n_bands = int(n_bands)
         self.resolution = int(resolution)
         self.dim = int(dim)
         self.axes = axes
@@ -202,7 +323,8 @@ class TriplaneField(torch.nn.Module):
         # TensoRF-style small random init: symmetric, so no direction is preferred at start,
         # and non-zero, so features of different places differ from iteration one.
         planes = torch.randn(3, dim, resolution, resolution, generator=generator) * init_std
-        self.planes = torch.nn.Parameter(planes)
+        # channels-last storage: .to()/.double()/copy_/optimizer state keep it (preserve_format).
+        self.planes = torch.nn.Parameter(planes.contiguous(memory_format=torch.channels_last))
         self.register_buffer("box_centre", box.centre.clone().float())
         self.register_buffer("box_half_size", box.half_size.clone().float())
 
@@ -215,8 +337,30 @@ class TriplaneField(torch.nn.Module):
         return (xyz - self.box_centre.to(xyz)) / self.box_half_size.to(xyz)
 
     def plane(self, name: str) -> torch.Tensor:
-        """The [D, R, R] plane 'xy', 'xz' or 'yz'."""
+        """The [D, R, R] plane 'xy', 'xz' or 'yz' (a channels-last view)."""
         return self.planes[PLANE_NAMES.index(name)]
+
+    def _use_numba(self, backend: str | None) -> bool:
+        b = self.backend if backend is None else backend
+        if b not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {b!r}")
+        cpu = self.planes.device.type == "cpu"
+        if b == "numba" and not cpu:
+            raise InputError("backend='numba' needs the planes on the CPU")
+        return b == "numba" or (b == "auto" and cpu)
+
+    def _planes_cl(self) -> torch.Tensor:
+        """planes as [3, R, R, D] contiguous: a view when stored channels-last (a copy, still
+        differentiable, otherwise, e.g. for planes swapped in by ``functional_call``)."""
+        pc = self.planes.permute(0, 2, 3, 1)
+        return pc if pc.is_contiguous() else pc.contiguous()
+
+    def _sample_numba(self, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """uv [N, 3, K, 2] -> sum over planes and samples [N, D] (numba kernels)."""
+        dtype = self.planes.dtype
+        return sample_planes(
+            self._planes_cl(), uv.to(dtype).contiguous(), weights.to(dtype), self.n_bands
+        )
 
     # --- lookups ------------------------------------------------------------------------------
     def _sample(self, uv: torch.Tensor) -> torch.Tensor:
@@ -233,10 +377,14 @@ class TriplaneField(torch.nn.Module):
     def _centre_uv(self, xyz_n: torch.Tensor) -> torch.Tensor:
         return torch.stack([xyz_n[:, list(ax)] for ax in PLANE_AXES], 0)  # [3, P, 2]
 
-    def query_points(self, xyz: torch.Tensor) -> torch.Tensor:
+    def query_points(self, xyz: torch.Tensor, backend: str | None = None) -> torch.Tensor:
         """Centre lookup for arbitrary world points [P, 3] -> [P, D] (sum over the planes)."""
         if xyz.ndim != 2 or xyz.shape[1] != 3:
             raise InputError(f"points must be [P, 3], got {tuple(xyz.shape)}")
+        if self._use_numba(backend):
+            xyz_n = self.normalize(xyz.to(self.planes.dtype))
+            uv = torch.stack([xyz_n[:, list(ax)] for ax in PLANE_AXES], 1)[:, :, None]
+            return self._sample_numba(uv, torch.ones(1, dtype=self.planes.dtype))
         order = self._spatial_order(xyz)
         outs = []
         for start in range(0, len(xyz), self.chunk_size * 25):
@@ -247,9 +395,10 @@ class TriplaneField(torch.nn.Module):
         return _unpermute(torch.cat(outs, 0), order)
 
     def _spatial_order(self, xyz: torch.Tensor) -> torch.Tensor:
-        """Morton (z-order) permutation of the points: neighbouring lookups then touch
-        neighbouring texels, which makes grid_sample (and above all its scatter-add backward)
-        about 1.7x faster at R=1024 than in the Gaussians' arbitrary order."""
+        """Morton (z-order) permutation of the points (torch path): neighbouring lookups then
+        touch neighbouring texels, which makes grid_sample (and above all its scatter-add
+        backward) about 1.7x faster at R=1024 than in the Gaussians' arbitrary order. The
+        numba path orders inside the kernels instead (one 2D order per plane)."""
         n = len(xyz)
         if n < 4096:
             return torch.arange(n, device=xyz.device)
@@ -265,17 +414,19 @@ class TriplaneField(torch.nn.Module):
         means: torch.Tensor,
         cov: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
         mode: str = "kernel",
+        backend: str | None = None,
     ) -> torch.Tensor:
         """Features g [N, D] of Gaussians with world means [N, 3].
 
         ``cov`` is the world covariance [N, 3, 3] or a (scales [N, 3], quats [N, 4] wxyz) pair;
         ``mode`` "kernel" = scale-aware 5x5 kernel encoding, "center" = one lookup per plane at
-        the projected centre (the "No SE" ablation; ``cov`` is then ignored).
+        the projected centre (the "No SE" ablation; ``cov`` is then ignored). ``backend``
+        overrides the field's ("auto" / "numba" / "torch") for this call.
         """
         if means.ndim != 2 or means.shape[1] != 3:
             raise InputError(f"means must be [N, 3], got {tuple(means.shape)}")
         if mode == "center":
-            return self.query_points(means)
+            return self.query_points(means, backend=backend)
         if mode != "kernel":
             raise ValueError(f"mode must be 'kernel' or 'center', got {mode!r}")
         if cov is None:
@@ -293,6 +444,11 @@ class TriplaneField(torch.nn.Module):
             if cov.shape != (n, 3, 3):
                 raise InputError(f"covariances must be [{n}, 3, 3], got {tuple(cov.shape)}")
             get_cov_idx = lambda i: cov[i]  # noqa: E731
+        if self._use_numba(backend):
+            dtype = self.planes.dtype
+            full = slice(None)
+            uv = self._kernel_uv(means, get_cov_idx(full))  # [N, 3, 25, 2]
+            return self._sample_numba(uv, _KERNEL_WEIGHTS.to(dtype))
         order = self._spatial_order(means)
         outs = []
         for s in range(0, n, self.chunk_size):
@@ -302,7 +458,9 @@ class TriplaneField(torch.nn.Module):
             return means.new_zeros(0, self.dim)
         return _unpermute(torch.cat(outs, 0), order)
 
-    def _kernel_chunk(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+    def _kernel_uv(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        """Sample positions [N, 3, 25, 2] (normalised (column, row) per plane) of the 5x5
+        kernel grids (differentiable in means and covariances)."""
         dtype = self.planes.dtype
         h = self.box_half_size.to(dtype)
         m_n = self.normalize(means.to(dtype))
@@ -318,7 +476,11 @@ class TriplaneField(torch.nn.Module):
             centre = torch.stack([m_n[:, i], m_n[:, j]], -1)  # [N, 2]
             # point_k = centre + A @ offset_k  -> [N, 25, 2]
             uvs.append(centre[:, None, :] + torch.einsum("nij,kj->nki", a, offsets))
-        uv = torch.stack(uvs, 0).reshape(3, -1, 2)  # [3, N*25, 2]
+        return torch.stack(uvs, 1)
+
+    def _kernel_chunk(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        dtype = self.planes.dtype
+        uv = self._kernel_uv(means, cov).transpose(0, 1).reshape(3, -1, 2)  # [3, N*25, 2]
         feats = self._sample(uv).reshape(3, len(means), 25, self.dim)
         w = _KERNEL_WEIGHTS.to(dtype=dtype, device=feats.device)
         return torch.einsum("pnkd,k->nd", feats, w)
@@ -328,8 +490,13 @@ class TriplaneField(torch.nn.Module):
         return self(gaussians.means, (gaussians.scales, gaussians.unit_quats), mode=mode)
 
     # --- regulariser ------------------------------------------------------------------------
-    def total_variation(self) -> torch.Tensor:
-        """L_TVL: mean squared difference of neighbouring texels, both axes, all planes."""
+    def total_variation(self, backend: str | None = None) -> torch.Tensor:
+        """L_TVL: mean squared difference of neighbouring texels, both axes, all planes.
+
+        The numba path (CPU default) is ~20-50x faster at R=1024 than the torch expression
+        (a dozen full-plane temporaries), which cost ~2 s per call there."""
+        if self._use_numba(backend):
+            return _TotalVariation.apply(self._planes_cl())
         p = self.planes
         dr = (p[:, :, 1:, :] - p[:, :, :-1, :]).pow(2).mean()
         dc = (p[:, :, :, 1:] - p[:, :, :, :-1]).pow(2).mean()

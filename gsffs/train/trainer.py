@@ -193,6 +193,7 @@ class Trainer:
                     "name": "appearance",
                 }
             )
+        groups += self._feature_groups()
         # fused: one kernel for all parameters, far less per-tensor overhead on the CPU.
         return torch.optim.Adam(groups, eps=1e-15, fused=True)
 
@@ -460,10 +461,12 @@ class Trainer:
             for k, p in enumerate(grp["params"]):
                 key = f"{grp['name']}.{k}"
                 if f"adam.{key}.exp_avg" in tensors:
+                    # empty_like keeps the parameter's memory layout (the triplanes are
+                    # channels-last); fused Adam needs moments laid out like the parameter.
                     self.optimizer.state[p] = {
                         "step": torch.tensor(meta["adam_steps"][key]),
-                        "exp_avg": tensors[f"adam.{key}.exp_avg"].clone(),
-                        "exp_avg_sq": tensors[f"adam.{key}.exp_avg_sq"].clone(),
+                        "exp_avg": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg"]),
+                        "exp_avg_sq": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg_sq"]),
                     }
         self.stats = DensifyStats(len(self.model))
         for name in ("grad_sum", "abs_grad_sum", "count", "max_radius"):

@@ -1,0 +1,124 @@
+"""The joint phase on a tiny synthetic scene: it runs every loss, checkpoints and resumes the
+feature field exactly, exports a private scene, and every ablation switch trains."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+from synthetic import make_scene
+
+from gsffs.configs import apply_overrides
+from gsffs.data import load_scene
+from gsffs.localize.private_scene import PrivateScene, export_private
+from gsffs.model.scene_file import load_scene_model
+from gsffs.train.config import profile
+from gsffs.train.trainer import Trainer
+
+GEOMETRY = 40
+
+
+def _cfg(total: int, **extra):
+    base = {
+        "geometry.iterations": GEOMETRY,
+        "total_iterations": total,
+        "geometry.downscale_until": 10,
+        "geometry.densify_from": 20,
+        "geometry.densify_interval": 20,
+        "geometry.densify_interval_late": 20,
+        "geometry.densify_until": GEOMETRY,
+        "geometry.render_mode": "gof",
+        "geometry.regularize_from": 30,
+        "preview_interval": 0,
+        "checkpoint_interval": 1000,
+        "n_threads": 1,
+        "features.coarse_resolution": 16,
+        "features.fine_resolution": 32,
+        "features.num_classes": 6,
+        "features.num_pairs": 128,
+    }
+    return apply_overrides(profile("cpu"), {**base, **extra})
+
+
+@pytest.fixture(scope="module")
+def scene_and_geometry(tmp_path_factory):
+    root = tmp_path_factory.mktemp("features")
+    data = make_scene(root / "data", n_views=6)
+    scene = load_scene(data)
+    geo = root / "geometry"
+    Trainer(scene, _cfg(GEOMETRY), geo).train(progress=False)
+    return scene, geo
+
+
+def _from_geometry(geo, dst):
+    (dst / "checkpoints").mkdir(parents=True)
+    shutil.copy(geo / "checkpoints" / "latest.safetensors", dst / "checkpoints")
+
+
+def test_joint_phase_trains_checkpoints_resumes_and_exports(scene_and_geometry, tmp_path):
+    scene, geo = scene_and_geometry
+    _from_geometry(geo, tmp_path / "a")
+    straight = Trainer(scene, _cfg(GEOMETRY + 6), tmp_path / "a")
+    straight.train(resume=True, progress=False)
+    last = straight
+    lines = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
+    assert lines, "metrics were logged"
+    for term in (
+        "nce_coarse",
+        "pro_coarse",
+        "ce_coarse",
+        "nce_fine",
+        "pro_fine",
+        "ce_fine",
+        "normal",
+    ):
+        assert term in lines[-1], term
+    assert last.features is not None
+    # Resume in the middle of the joint phase: the same parameters at the end, up to the joint
+    # phase's float non-determinism (two uninterrupted runs already differ by ~1e-7 after 3
+    # steps, which Adam amplifies; the geometry phase resumes bit-exactly, see
+    # test_train_geometry). A lost optimiser state would differ by ~1e-2 (one Adam step).
+    _from_geometry(geo, tmp_path / "b")
+    Trainer(scene, _cfg(GEOMETRY + 3), tmp_path / "b").train(resume=True, progress=False)
+    resumed = Trainer(scene, _cfg(GEOMETRY + 6), tmp_path / "b")
+    resumed.train(resume=True, progress=False)
+    for lv in ("coarse", "fine"):
+        a = straight.features.triplanes[lv].planes
+        b = resumed.features.triplanes[lv].planes
+        assert torch.allclose(a, b, atol=1e-3), lv
+        pa = straight.features.prototypes[lv].features
+        pb = resumed.features.prototypes[lv].features
+        assert torch.allclose(pa, pb, atol=1e-3), lv
+    # The model file holds the feature field; the private export holds none of it.
+    model = load_scene_model(tmp_path / "a")
+    assert model.features is not None and model.meta["has_features"]
+    report = export_private(model, tmp_path / "private.safetensors")
+    assert report["private_scene_bytes"] < report["full_scene_bytes"]
+    private = PrivateScene.load(tmp_path / "private.safetensors")
+    assert set(private.labels) == {"coarse", "fine"}
+
+
+@pytest.mark.parametrize(
+    "switch",
+    [
+        {"features.levels": "coarse"},
+        {"features.levels": "fine"},
+        {"features.clustering": "kmeans"},
+        {"features.use_ce": False},
+        {"features.use_mvr": False},
+        {"features.scale_aware": False},
+    ],
+    ids=["coarse-only", "fine-only", "kmeans", "no-ce", "no-mvr", "no-se"],
+)
+def test_every_ablation_switch_trains(scene_and_geometry, tmp_path, switch):
+    scene, geo = scene_and_geometry
+    _from_geometry(geo, tmp_path)
+    trainer = Trainer(scene, _cfg(GEOMETRY + 2, **switch), tmp_path)
+    trainer.train(resume=True, progress=False)
+    last = json.loads((tmp_path / "metrics.jsonl").read_text().splitlines()[-1])
+    levels = switch.get("features.levels", "coarse,fine").split(",")
+    assert set(trainer.features.triplanes) == set(levels)
+    assert all(f"nce_{lv}" in last for lv in levels)
+    assert (f"ce_{levels[0]}" in last) == switch.get("features.use_ce", True)
