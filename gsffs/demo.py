@@ -46,6 +46,7 @@ FULL = DemoPlan(
         "geometry.iterations": 1500,
         "total_iterations": 2100,
         "geometry.render_mode": "ewa",
+        "geometry.densify.max_gaussians": 40_000,
         "features.coarse_resolution": 128,
         "features.fine_resolution": 256,
         "checkpoint_interval": 250,
@@ -54,17 +55,18 @@ FULL = DemoPlan(
     {},
 )
 QUICK = DemoPlan(
-    RoomConfig(width=96, height=72, n_views=24),
+    RoomConfig(width=96, height=72, n_views=32),
     {
-        "geometry.iterations": 400,
-        "total_iterations": 520,
+        "geometry.iterations": 300,
+        "total_iterations": 420,
         "geometry.render_mode": "ewa",
+        "geometry.densify.max_gaussians": 12_000,
         "geometry.downscale_until": 100,
         "geometry.densify_from": 50,
         "geometry.densify_interval": 50,
         "geometry.densify_interval_late": 50,
         "geometry.densify_late_from": 200,
-        "geometry.densify_until": 350,
+        "geometry.densify_until": 250,
         "geometry.opacity_reset_interval": 10_000,
         "geometry.sh_degree_interval": 100,
         "features.coarse_resolution": 64,
@@ -73,7 +75,7 @@ QUICK = DemoPlan(
         "checkpoint_interval": 200,
         "preview_interval": 0,
     },
-    {"coarse_steps": 30, "fine_steps": 60},
+    {"coarse_steps": 40, "fine_steps": 40},
 )
 
 

@@ -47,7 +47,8 @@ LOCALIZE_PROFILES = {
     "7scenes": LocalizeConfig(),
     "cambridge": LocalizeConfig(150, 300, 0.5, 0.2),
     "indoor6": LocalizeConfig(150, 300, 0.3, 0.2),
-    "cpu": LocalizeConfig(50, 100, 0.3, 0.15, photometric_steps=100),
+    # Fewer steps with larger ones: a retrieval start can be 10-20 degrees off.
+    "cpu": LocalizeConfig(60, 80, 1.0, 0.3, photometric_steps=100, photometric_lr=0.5),
 }
 
 
