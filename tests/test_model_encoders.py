@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 import torch
@@ -82,39 +81,6 @@ def test_convnext_block_is_residual_and_keeps_shape():
         assert torch.allclose(block(x), whole, atol=1e-6)
     head = SegmentationHead(12, 7)
     assert head(x).shape == (2, 7, 9, 11)
-
-
-def test_cpu_forward_and_backward_time_at_135x240():
-    torch.manual_seed(0)
-    model = FeatureEncoders()
-    image = _image(1, 135, 240)
-
-    def best_of(fn, n: int = 3) -> float:
-        fn()
-        times = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return min(times) * 1e3
-
-    x = (image - model.mean) / model.std
-    with torch.no_grad():
-        t_backbone = best_of(lambda: model.coarse.backbone(x))
-        t_coarse = best_of(lambda: model.coarse(x))
-        t_fine = best_of(lambda: model.fine(x))
-        t_all = best_of(lambda: model(image))
-
-    def step():
-        out = model(image)
-        sum(v.square().mean() for v in out.values()).backward()
-
-    t_step = best_of(step)
-    print(
-        f"\n135x240, {torch.get_num_threads()} threads, best of 3 (shared machine): conv "
-        f"backbone {t_backbone:.1f} ms, coarse encoder {t_coarse:.1f} ms, fine encoder "
-        f"{t_fine:.1f} ms, all + heads {t_all:.1f} ms, forward+backward {t_step:.1f} ms"
-    )
 
 
 def test_state_round_trip_through_safetensors(tmp_path):

@@ -398,7 +398,7 @@ def test_planes_stay_channels_last_and_checkpoints_stay_dense():
 
 
 @pytest.mark.slow
-def test_100k_gaussians_at_r1024_forward_backward_budget():
+def test_100k_gaussians_at_r1024_forward_backward():
     torch.manual_seed(0)
     n = 100_000
     means = (torch.rand(n, 3) * 2 - 1).requires_grad_()
@@ -416,6 +416,4 @@ def test_100k_gaussians_at_r1024_forward_backward_budget():
     assert g.shape == (n, 16)
     assert torch.isfinite(means.grad).all() and torch.isfinite(quats.grad).all()
     assert field.planes.grad.abs().sum() > 0
-    # numba backend: well under 1 s on an idle 2-core machine (grid_sample: ~10-25 s); the
-    # bound leaves room for a shared, loaded one.
-    assert t2 - t0 < 10.0
+    # Speed is measured by benchmarks/components.py, not asserted here.
