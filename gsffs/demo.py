@@ -28,7 +28,7 @@ from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulat
 from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses, localize_queries
 from gsffs.localize.private_scene import PrivateScene, export_private
 from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import profile
+from gsffs.train.config import scaled_profile
 from gsffs.train.nvs import render_split
 from gsffs.train.trainer import Trainer
 
@@ -36,17 +36,28 @@ from gsffs.train.trainer import Trainer
 @dataclass(frozen=True)
 class DemoPlan:
     room: RoomConfig
-    train: dict  # overrides of the cpu profile
+    geometry_iterations: int  # the schedule of the paper in proportion (scaled_profile)
+    total_iterations: int
+    train: dict  # overrides of that profile
     localize: dict  # overrides of the cpu localization profile
 
 
 FULL = DemoPlan(
     RoomConfig(width=160, height=120, n_views=48),
+    1000,
+    1500,
     {
-        "geometry.iterations": 1500,
-        "total_iterations": 2100,
+        # Short schedules: densify every 100 iterations and skip opacity resets (at this
+        # length a reset has no time to recover; measured: it collapses the scene).
         "geometry.render_mode": "ewa",
-        "geometry.densify.max_gaussians": 40_000,
+        "geometry.downscale_until": 250,
+        "geometry.densify_from": 100,
+        "geometry.densify_interval": 100,
+        "geometry.densify_interval_late": 100,
+        "geometry.densify_until": 800,
+        "geometry.opacity_reset_interval": 100_000,
+        "geometry.sh_degree_interval": 200,
+        "geometry.densify.max_gaussians": 25_000,
         "features.coarse_resolution": 128,
         "features.fine_resolution": 256,
         "checkpoint_interval": 250,
@@ -56,19 +67,18 @@ FULL = DemoPlan(
 )
 QUICK = DemoPlan(
     RoomConfig(width=96, height=72, n_views=32),
+    300,
+    420,
     {
-        "geometry.iterations": 300,
-        "total_iterations": 420,
         "geometry.render_mode": "ewa",
-        "geometry.densify.max_gaussians": 12_000,
         "geometry.downscale_until": 100,
         "geometry.densify_from": 50,
         "geometry.densify_interval": 50,
         "geometry.densify_interval_late": 50,
-        "geometry.densify_late_from": 200,
         "geometry.densify_until": 250,
-        "geometry.opacity_reset_interval": 10_000,
+        "geometry.opacity_reset_interval": 100_000,
         "geometry.sh_degree_interval": 100,
+        "geometry.densify.max_gaussians": 12_000,
         "features.coarse_resolution": 64,
         "features.fine_resolution": 128,
         "features.num_pairs": 512,
@@ -93,7 +103,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     scene = load_scene(scene_dir)
 
     say("[demo] 2/5 training (geometry phase, then the joint feature phase)")
-    cfg = apply_overrides(profile("cpu"), {**plan.train, "seed": seed})
+    cfg = scaled_profile(plan.geometry_iterations, plan.total_iterations)
+    cfg = apply_overrides(cfg, {**plan.train, "seed": seed})
     run_dir = out / "run"
     t0 = time.perf_counter()
     Trainer(scene, cfg, run_dir).train(resume=True, progress=progress)

@@ -105,8 +105,14 @@ def densify_and_prune(
     scene_extent: float,
     prune_large: bool,
     generator: torch.Generator | None = None,
+    prune_transparent: bool = True,
 ) -> dict[str, int]:
-    """One densification step. Returns counts {cloned, split, pruned, total}."""
+    """One densification step. Returns counts {cloned, split, pruned, total}.
+
+    ``prune_transparent=False`` keeps low-opacity Gaussians this time (the trainer passes it
+    right after an opacity reset, when every opacity is low by construction). Pruning never
+    removes every Gaussian.
+    """
     n = len(model)
     mean_grad = stats.grad_sum / stats.count.clamp(min=1)
     selected = mean_grad >= cfg.grad_threshold
@@ -154,11 +160,15 @@ def densify_and_prune(
 
     # Prune: split originals, transparent, and (after an opacity reset) oversized Gaussians.
     opac = model.opacities.detach()
-    prune = split | (opac < cfg.min_opacity)
+    prune = split.clone()
+    if prune_transparent:
+        prune |= opac < cfg.min_opacity
     if prune_large:
         prune |= stats.max_radius > cfg.max_screen_radius
         prune |= max_scale > cfg.max_world_scale * scene_extent
     keep = ~prune
+    if not keep.any() and new_values["means"].shape[0] == 0:
+        keep = ~split  # never leave an empty scene: keep what pruning would have removed
     _replace_parameters(model, optimizer, keep, new_values)
     n_total = len(model)
     stats.reset(n_total)  # statistics restart after each densification, as in 3DGS

@@ -97,6 +97,20 @@ def _scaled(cfg: TrainConfig, factor: float) -> TrainConfig:
 PROFILES = ("paper", "cpu")
 
 
+def scaled_profile(geometry_iterations: int, total_iterations: int) -> TrainConfig:
+    """The paper's schedule in proportion for a geometry phase of ``geometry_iterations``
+    (densification, downscaling, opacity resets, SH steps, GoF regularisers all scale with it)
+    and a run of ``total_iterations``; what the cpu profile does for one size."""
+    cfg = _scaled(
+        TrainConfig(profile="cpu"), geometry_iterations / TrainConfig().geometry.iterations
+    )
+    cfg.geometry.iterations = geometry_iterations
+    cfg.geometry.regularize_from = int(geometry_iterations * 2 / 3)
+    cfg.total_iterations = total_iterations
+    cfg.geometry.densify.max_gaussians = 150_000
+    return cfg
+
+
 def profile(name: str) -> TrainConfig:
     """The named profile's config (see the module docstring)."""
     if name == "paper":
@@ -105,11 +119,7 @@ def profile(name: str) -> TrainConfig:
         # One fifth of the paper's schedule. The GoF regularisers start two thirds into the
         # geometry phase instead of at its end, so that a geometry-only run is GoF-regularised
         # too (the paper switches them on together with the feature losses, at 15k of 50k).
-        cfg = _scaled(TrainConfig(profile="cpu"), 0.2)
-        cfg.geometry.regularize_from = int(cfg.geometry.iterations * 2 / 3)
-        cfg.geometry.densify.max_gaussians = 150_000
-        cfg.log_interval = 10
-        return cfg
+        return scaled_profile(3_000, 10_000)
     from gsffs.errors import InputError
 
     raise InputError(f"unknown profile {name!r}; choose one of {PROFILES}")

@@ -382,6 +382,10 @@ class Trainer:
         if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
             prune_large = it1 > g.opacity_reset_interval
             old_means = self.model.means.detach().clone()
+            # Right after an opacity reset every opacity is low: give them one interval to
+            # recover before pruning by opacity (3DGS's 100 iterations at the paper's scale).
+            last_reset = (it1 - 1) // g.opacity_reset_interval * g.opacity_reset_interval
+            recovered = last_reset == 0 or it1 - last_reset > self._densify_interval(it1)
             densify_and_prune(
                 self.model,
                 self.optimizer,
@@ -390,6 +394,7 @@ class Trainer:
                 self.extent,
                 prune_large,
                 self.generator,
+                prune_transparent=recovered,
             )
             if self.features is not None:  # densifying in the joint phase: carry the labels over
                 for protos in self.features.prototypes.values():
