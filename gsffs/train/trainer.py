@@ -164,7 +164,12 @@ class Trainer:
                 "the scene has no SfM points and none could be triangulated from its images",
                 scene.source.get("path"),
             )
-        self.model = GaussianModel.from_points(scene.points, scene.colors, self.g.sh_degree)
+        points, colors = scene.points, scene.colors
+        cap = self.g.densify.max_gaussians
+        if len(points) > cap:  # the cap holds from the start, not only for densification
+            keep = torch.randperm(len(points), generator=self.generator)[:cap].sort().values.numpy()
+            points, colors = points[keep], colors[keep]
+        self.model = GaussianModel.from_points(points, colors, self.g.sh_degree)
         n_slots = len(self.indices) if self.g.appearance_embedding else 0
         self.appearance = AppearanceEmbedding(n_slots) if n_slots else None
         self.optimizer = self._make_optimizer()
