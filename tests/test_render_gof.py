@@ -307,3 +307,33 @@ def test_nothing_visible_gives_background_and_zero_gradients():
     assert float(out.alpha.detach().abs().max()) == 0.0
     sum(getattr(out, k).sum() for k in FIELDS).backward()
     assert all(float(x.grad.abs().max()) == 0.0 for x in leaves[3:])
+
+
+def test_public_rasterize_gof_mode_matches_render_gof_and_gives_view_space_gradients():
+    from gsffs.render import rasterize
+    from gsffs.render.gof import render_gof
+
+    g = torch.Generator().manual_seed(3)
+    n = 200
+    means = torch.randn(n, 3, generator=g) * 0.6 + torch.tensor([0.0, 0.0, 4.0])
+    quats = torch.randn(n, 4, generator=g)
+    quats = quats / quats.norm(dim=1, keepdim=True)
+    scales = torch.rand(n, 3, generator=g) * 0.1 + 0.02
+    opac = torch.rand(n, generator=g) * 0.7 + 0.2
+    ch = torch.rand(n, 4, generator=g)
+    w2c = torch.eye(4)
+    cam = (70.0, 72.0, 31.3, 22.8, 64, 48)
+    ref = render_gof(means, quats, scales, opac, ch, w2c, *cam)
+    m = means.clone().requires_grad_()
+    out = rasterize(m, quats, scales, opac, ch, w2c, cam, mode="gof")
+    # rasterize takes the centre rays from the 2D means (float32 rounding of (f u + c - c) / f),
+    # so agreement is to float32 round-off, not bitwise.
+    assert torch.allclose(out.render, ref.render, atol=1e-5)
+    assert torch.allclose(out.extras["normals"], ref.normal, atol=1e-5)
+    scale = float(ref.distortion.abs().max())
+    assert (out.extras["distortion"] - ref.distortion).abs().max() < 1e-2 * scale
+    assert torch.allclose(out.median_depth, ref.median_depth, atol=1e-4)
+    out.render.sum().backward()
+    grad = out.means2d_grad()
+    assert grad is not None and grad[out.visible].abs().sum() > 0
+    assert torch.isfinite(m.grad).all()
