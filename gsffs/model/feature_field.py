@@ -12,8 +12,6 @@ from gsffs.model.encoders import FeatureEncoders
 from gsffs.model.prototypes import Prototypes
 from gsffs.model.triplane import SceneBox, TriplaneField
 
-LEVELS = ("coarse", "fine")
-
 
 @dataclass
 class FeatureConfig:

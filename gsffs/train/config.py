@@ -40,7 +40,6 @@ class GeometryConfig:
     lambda_normal: float = 0.05
     lambda_depth: float = 0.05  # depth prior where the scene has depth
     appearance_embedding: bool = False  # per-image affine colour (illumination change)
-    random_background: bool = False
     # Learning rates (GoF = 3DGS); means' rate is multiplied by the scene extent.
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
