@@ -29,7 +29,30 @@ def _peak_rss_mib() -> float:
     return float("nan")
 
 
-def run_one(data: str, downscale: float, mode: str, out: str, overrides: list[str]) -> dict:
+def contact_sheet(model, scene, indices: list[int], path: Path) -> None:
+    """One row per view: real image | render | depth | normals (normals only in GoF mode)."""
+    import numpy as np
+    from PIL import Image
+
+    from gsffs.train.nvs import depth_to_rgb, render_image
+
+    rows = []
+    for i in indices:
+        out = render_image(model, scene, i)
+        tiles = [scene.load_image(i), out.render.clamp(0, 1).numpy()]
+        tiles.append(depth_to_rgb(out.depth.numpy(), out.alpha.numpy()))
+        normals = out.extras.get("normals")
+        if normals is not None:
+            tiles.append((normals.numpy() + 1) / 2)
+        rows.append(np.concatenate(tiles, 1))
+    sheet = (np.clip(np.concatenate(rows, 0), 0, 1) * 255 + 0.5).astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(sheet).save(path)
+
+
+def run_one(
+    data: str, downscale: float, mode: str, out: str, overrides: list[str], sheet: str
+) -> dict:
     """Train one configuration in this process and evaluate it (called in a subprocess)."""
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.data import load_scene
@@ -45,10 +68,12 @@ def run_one(data: str, downscale: float, mode: str, out: str, overrides: list[st
     cfg = apply_overrides(cfg, {**sets, **parse_set_args(overrides)})
     scene = load_scene(data, downscale=downscale)
     t0 = time.perf_counter()
-    result = Trainer(scene, cfg, out).train(progress=True)
+    result = Trainer(scene, cfg, out).train(until=cfg.geometry.iterations, progress=True)
     train_s = time.perf_counter() - t0
     model = load_scene_model(out)
-    nvs = evaluate_nvs(model, scene, scene.split("query") or scene.split("mapping"))
+    views = scene.split("query") or scene.split("mapping")
+    nvs = evaluate_nvs(model, scene, views)
+    contact_sheet(model, scene, views[:: max(1, len(views) // 4)][:4], Path(sheet))
     return {
         "mode": mode,
         "iterations": result["iterations"],
@@ -59,6 +84,8 @@ def run_one(data: str, downscale: float, mode: str, out: str, overrides: list[st
         "query_ssim": nvs["mean_ssim"],
         "num_query": nvs["num_images"],
         "resolution": f"{scene.cameras[0].width}x{scene.cameras[0].height}",
+        "per_image_psnr": {r["name"]: r["psnr"] for r in nvs["images"]},
+        "sheet": sheet,
     }
 
 
@@ -81,7 +108,9 @@ def main() -> int:
         args.overrides = ["geometry.iterations=300", "total_iterations=300", *args.overrides]
     if args._child:
         mode, out = args._child
-        print("RESULT " + json.dumps(run_one(args.data, args.downscale, mode, out, args.overrides)))
+        sheet = str(Path(args.json).with_suffix("")) + f"_{mode}_queries.png"
+        result = run_one(args.data, args.downscale, mode, out, args.overrides, sheet)
+        print("RESULT " + json.dumps(result))
         return 0
     rows = []
     for mode in args.modes.split(","):
@@ -92,6 +121,8 @@ def main() -> int:
             args.data,
             "--downscale",
             str(args.downscale),
+            "--json",
+            args.json,
             "--_child",
             mode,
             str(Path(args.out) / mode),

@@ -188,33 +188,6 @@ def resolve_train_config(args: argparse.Namespace):
     return cfg
 
 
-def start_from_geometry(trainer, init: str | None) -> None:
-    """--stage features: copy the geometry run's checkpoint in (if --init), check its phase."""
-    import shutil
-    from pathlib import Path
-
-    from gsffs.errors import InputError
-    from gsffs.model.gaussians import load_checkpoint
-
-    if init is not None:
-        src = Path(init) / "checkpoints" / "latest.safetensors"
-        if not src.is_file():
-            raise InputError(
-                "no checkpoint in the geometry run (checkpoints/latest.safetensors)", init
-            )
-        trainer.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src, trainer.checkpoint_path)
-    if not trainer.checkpoint_path.is_file():
-        raise InputError("--stage features needs a geometry run: give --init RUN", trainer.run_dir)
-    done = int(load_checkpoint(trainer.checkpoint_path)[1]["iteration"])
-    if done < trainer.g.iterations:
-        raise InputError(
-            f"the geometry phase ended at iteration {trainer.g.iterations} but this run stopped at "
-            f"{done}: finish it with --stage geometry --resume first",
-            trainer.checkpoint_path,
-        )
-
-
 @command("train", "train a scene's Gaussians from posed images (GoF style)", _train_arguments)
 def train(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
@@ -226,7 +199,7 @@ def train(args: argparse.Namespace) -> int:
     until = cfg.geometry.iterations if args.stage == "geometry" else cfg.total_iterations
     resume = args.resume
     if args.stage == "features":
-        start_from_geometry(trainer, args.init)
+        trainer.start_from_geometry(args.init)
         resume = True
     try:
         result = trainer.train(until=until, resume=resume, progress=not args.quiet)
@@ -510,6 +483,68 @@ def export_private_cmd(args: argparse.Namespace) -> int:
         f"full scene {report['full_scene_bytes'] / mib:.2f} MiB"
     )
     return 0
+
+
+# ---- privacy-audit -------------------------------------------------------------------------
+
+
+def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--train-scenes",
+        nargs="+",
+        default=[],
+        metavar="RUN",
+        help="trained runs with features the inverters learn from (omit both scene options "
+        "to generate and train the embedded room family)",
+    )
+    p.add_argument(
+        "--eval-scene",
+        default=None,
+        metavar="RUN",
+        help="the held-out run the attack is scored on (alone, or also among --train-scenes: "
+        "its views are split into two disjoint parts by camera position)",
+    )
+    p.add_argument("--out", required=True, help="output folder (report, examples, weights)")
+    p.add_argument(
+        "--profile", default="default", choices=["default", "tiny"], help="named audit config"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an audit setting, e.g. --set iterations=2000 --set family.plan=full",
+    )
+    p.add_argument("--quiet", action="store_true")
+
+
+@command(
+    "privacy-audit",
+    "image inversion attack on feature / label renders, and a storage check of the private scene",
+    _privacy_audit_arguments,
+)
+def privacy_audit(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gsffs.audit import audit_profile, run_audit
+    from gsffs.audit.family import build_family
+    from gsffs.configs import apply_overrides, parse_set_args
+    from gsffs.errors import InputError
+
+    cfg = apply_overrides(audit_profile(args.profile), parse_set_args(args.overrides))
+    train, evaluate = list(args.train_scenes), args.eval_scene
+    if evaluate is None and train:
+        raise InputError("--train-scenes needs --eval-scene (the held-out run)")
+    if evaluate is None:
+        train, evaluate = build_family(
+            Path(args.out) / "scenes", cfg.family, cfg.n_threads, progress=not args.quiet
+        )
+    report = run_audit(train, evaluate, args.out, cfg, progress=not args.quiet)
+    for kind, r in report["results"].items():
+        print(f"{kind:<13} PSNR {r['psnr']:6.2f} dB  SSIM {r['ssim']:.3f}  LPIPS null")
+    print(f"storage check: {'ok' if report['storage_ok'] else 'FAILED'} -> {args.out}/audit.md")
+    return 0 if report["storage_ok"] else 1
 
 
 # ---- demo ----------------------------------------------------------------------------------

@@ -5,7 +5,9 @@ the k nearest views (camera centre distance, optical axes within 60 degrees) -> 
 with the known poses -> multi-view tracks (connected components, tracks seeing one image twice
 are dropped) -> DLT + Gauss-Newton refinement with the poses fixed -> reprojection-error,
 cheirality and triangulation-angle filtering. Cached as ``sfm_points.npz`` in a cache folder,
-keyed by a hash of the inputs, written atomically.
+keyed by a hash of the inputs, written atomically. ``triangulate_scene`` also returns the
+observations (which mapping keypoint sees which point) for structure-based localization; the
+cache keeps points and colours only.
 
 ``two_view_check`` is the convention test: matches verified by a pose-free RANSAC fundamental
 matrix, triangulated with the loaded poses; wrong conventions give large reprojection errors or
@@ -183,16 +185,38 @@ def neighbour_pairs(w2c: np.ndarray, k: int, max_axis_angle_deg: float) -> list[
 
 
 @dataclass
+class SfmObservations:
+    """Which mapping keypoint sees which 3D point: one row per kept observation.
+
+    ``keypoint_index`` indexes the ``Features`` that ``extract`` gives for that image with the
+    same ``SfmOptions`` (max_size, max_features); ``xy`` is that keypoint's pixel there.
+    """
+
+    point_index: np.ndarray  # [M] int64, into SfmResult.points
+    image_index: np.ndarray  # [M] int64, scene image index
+    keypoint_index: np.ndarray  # [M] int64, into that image's keypoints
+    xy: np.ndarray  # [M, 2] float64 pixels at the feature resolution
+
+
+@dataclass
 class SfmResult:
     points: np.ndarray  # [P, 3]
     colors: np.ndarray  # [P, 3] uint8
     stats: dict
+    observations: SfmObservations | None = None  # not cached by ensure_points
 
 
 def triangulate_scene(
-    scene: Scene, indices: list[int] | None = None, options: SfmOptions | None = None
+    scene: Scene,
+    indices: list[int] | None = None,
+    options: SfmOptions | None = None,
+    features: list[Features] | None = None,
 ) -> SfmResult:
-    """Triangulate points from images ``indices`` (default: mapping) with the known poses."""
+    """Triangulate points from images ``indices`` (default: mapping) with the known poses.
+
+    ``features``: the images' keypoints if the caller already extracted them (one per index,
+    from ``extract`` with the same options), so they are not extracted twice.
+    """
     o = options or SfmOptions()
     t0 = time.perf_counter()
     ids = list(scene.split("mapping") if indices is None else indices)
@@ -201,7 +225,13 @@ def triangulate_scene(
             f"need at least 2 mapping images to triangulate points, got {len(ids)}",
             scene.source.get("path"),
         )
-    feats = [extract(scene, i, o.max_size, o.max_features) for i in ids]
+    if features is not None and len(features) != len(ids):
+        raise ValueError(f"got {len(features)} feature sets for {len(ids)} images")
+    feats = (
+        features
+        if features is not None
+        else [extract(scene, i, o.max_size, o.max_features) for i in ids]
+    )
     cams = [f.camera for f in feats]
     w2c = scene.w2c[ids]
     proj = _projections(cams, w2c)
@@ -278,7 +308,14 @@ def triangulate_scene(
         "resolution": sorted({f"{c.width}x{c.height}" for c in cams}),
         "seconds": round(time.perf_counter() - t0, 2),
     }
-    return SfmResult(x[keep], colors, stats)
+    kept = obs[keep_obs]
+    observations = SfmObservations(
+        point_index=(np.cumsum(keep) - 1)[track[keep_obs]].astype(np.int64),
+        image_index=np.asarray(ids, dtype=np.int64)[kp_img[kept]],
+        keypoint_index=(kept - offsets[kp_img[kept]]).astype(np.int64),
+        xy=kp_xy[kept],
+    )
+    return SfmResult(x[keep], colors, stats, observations)
 
 
 def _cache_key(scene: Scene, ids: list[int], o: SfmOptions) -> str:

@@ -118,7 +118,8 @@ def markdown_table(reports: Mapping[str, dict]) -> str:
         "median t / scene dist",
         "median R (deg)",
     ]
-    if metric:
+    show_5cm = metric and "5cm/5deg" not in ladder_labels  # the metric ladder already has it
+    if show_5cm:
         head.append("5cm/5deg")
     head += ladder_labels
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
@@ -131,7 +132,7 @@ def markdown_table(reports: Mapping[str, dict]) -> str:
             f"{r['median_t_rel'] * 100:.2f}%",
             f"{r['median_r_err_deg']:.3g}",
         ]
-        if metric:
+        if show_5cm:
             row.append(f"{r['recall_5cm_5deg'] * 100:.1f}%")
         row += [f"{step['recall'] * 100:.1f}%" for step in r["ladder"]]
         lines.append("| " + " | ".join(row) + " |")

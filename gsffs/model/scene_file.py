@@ -20,6 +20,11 @@ class SceneModel:
     path: Path
     features: FeatureField | None = None  # present once the joint phase has run
 
+    @property
+    def render_mode(self) -> str:
+        """The rasterizer mode the scene was trained with ("gof" or "ewa")."""
+        return self.meta.get("render_mode", "ewa")
+
 
 def resolve_model_path(path: str | Path) -> Path:
     """A run folder or a scene file -> the scene file's path."""

@@ -3,8 +3,9 @@
 ``paper``: the paper's numbers (METHOD_NOTES 2): 50k iterations, photometric only until 15k,
 densification until 15k (every 600 until 7.5k, 400 after), images downscaled x4 until 7.5k,
 GoF regularisers from 15k to the end; learning rates as GoF.
-``cpu``: the same schedule in proportion, sized so that fox's geometry phase at 1/8
-resolution trains in under 20 minutes on a 2-core CPU.
+``cpu``: the geometry schedule in proportion (one fifth), sized so that fox's geometry phase
+at 1/8 resolution trains in under 20 minutes on a 2-core CPU, and a shorter joint phase with
+smaller triplanes so that it fits 40 minutes (see ``profile``).
 
 Iteration counts are absolute; ``profile(name)`` builds them from one scale factor so the
 proportions stay the paper's.
@@ -115,10 +116,17 @@ def profile(name: str) -> TrainConfig:
     if name == "paper":
         return TrainConfig()
     if name == "cpu":
-        # One fifth of the paper's schedule. The GoF regularisers start two thirds into the
-        # geometry phase instead of at its end, so that a geometry-only run is GoF-regularised
-        # too (the paper switches them on together with the feature losses, at 15k of 50k).
-        return scaled_profile(3_000, 10_000)
+        # The geometry phase is one fifth of the paper's. The GoF regularisers start two thirds
+        # into it instead of at its end, so that a geometry-only run is GoF-regularised too
+        # (the paper switches them on together with the feature losses, at 15k of 50k).
+        # The joint phase is 3k iterations, not 7k in proportion: a joint step costs ~5 geometry
+        # steps on a CPU (two encoder passes with backward, four renders) and the phase must
+        # fit 40 minutes on fox at 135x240. The triplanes are 128 / 512 instead of 256 / 1024:
+        # at 1/8 resolution a 1024^2 plane is finer than any Gaussian's footprint, and Adam and
+        # the TV term over 53M plane cells alone cost ~0.8 s per step here (13M cells: ~0.2 s).
+        cfg = scaled_profile(3_000, 6_000)
+        cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
+        return cfg
     from gsffs.errors import InputError
 
     raise InputError(f"unknown profile {name!r}; choose one of {PROFILES}")

@@ -31,6 +31,7 @@ def render_image(
             scene.cameras[i],
             filter_3d=model.filter_3d,
             n_threads=n_threads,
+            mode=model.render_mode,
         )
 
 

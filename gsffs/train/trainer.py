@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,6 +146,9 @@ class Trainer:
         self.extent = camera_extent(scene, self.indices)
         self.iteration = 0
         self.bad_steps = 0
+        # Wall seconds per part of a step (render / encoders / mvr / losses / backward / update),
+        # summed over the steps of this process; benchmarks read it for the time split.
+        self.section_seconds: dict[str, float] = defaultdict(float)
         self._views: dict[int, list[View]] = {}
         self._order: list[int] = []
         self.features: FeatureField | None = None
@@ -272,6 +277,12 @@ class Trainer:
         )
 
     # ---- one step -------------------------------------------------------------------------
+    @contextmanager
+    def _timed(self, section: str):
+        t0 = time.perf_counter()
+        yield
+        self.section_seconds[section] += time.perf_counter() - t0
+
     def _rasterize(self, colors: torch.Tensor, view: View):
         m = self.model
         return rasterize(
@@ -284,6 +295,7 @@ class Trainer:
             view.camera,
             filter_3d=self.filter_3d,
             n_threads=self.cfg.n_threads or None,
+            mode=self.g.render_mode,
         )
 
     def render_view(self, view: View, sh_degree: int | None = None):
@@ -303,60 +315,66 @@ class Trainer:
                 group["lr"] = self._means_lr(it)
 
         n_threads = self.cfg.n_threads or None
-        colors = self.model.colors(view.center, sh_degree)
-        if self.joint is not None:
-            per_g = self.joint.per_gaussian(self.model)
-            rendered = self.joint.render(
-                self.model,
-                colors,
-                per_g,
-                view.w2c,
-                view.camera,
-                self.filter_3d,
-                n_threads,
-                g.render_mode,
-            )
-            out = rendered.full
-        else:
-            out = self._rasterize(colors, view)
-        rgb = out.render[..., :3]
-        if self.appearance is not None:
-            rgb = self.appearance(rgb, slot)
-        loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
-        terms = {"rgb": float(loss.detach())}
-        if view.depth is not None and g.lambda_depth > 0:
-            valid = torch.isfinite(view.depth) & (out.alpha.detach() > 0.5)
-            if valid.any():
-                d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
-                loss = loss + g.lambda_depth * d_loss
-                terms["depth"] = float(d_loss.detach())
-        if "distortion" in out.extras and it >= g.regularize_from:
-            dist = out.extras["distortion"].mean()
-            normal = depth_normal_loss(
-                out.extras["normals"], out.median_depth, view.camera, out.alpha
-            )
-            loss = loss + g.lambda_distortion * dist + g.lambda_normal * normal
-            terms["distortion"], terms["normal"] = float(dist.detach()), float(normal.detach())
+        with self._timed("render"):
+            colors = self.model.colors(view.center, sh_degree)
+            if self.joint is not None:
+                per_g = self.joint.per_gaussian(self.model)
+                rendered = self.joint.render(
+                    self.model,
+                    colors,
+                    per_g,
+                    view.w2c,
+                    view.camera,
+                    self.filter_3d,
+                    n_threads,
+                    g.render_mode,
+                )
+                out = rendered.full
+            else:
+                out = self._rasterize(colors, view)
+        with self._timed("losses"):  # photometric, depth prior, GoF terms
+            rgb = out.render[..., :3]
+            if self.appearance is not None:
+                rgb = self.appearance(rgb, slot)
+            loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
+            terms = {"rgb": float(loss.detach())}
+            if view.depth is not None and g.lambda_depth > 0:
+                valid = torch.isfinite(view.depth) & (out.alpha.detach() > 0.5)
+                if valid.any():
+                    d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
+                    loss = loss + g.lambda_depth * d_loss
+                    terms["depth"] = float(d_loss.detach())
+            if "distortion" in out.extras and it >= g.regularize_from:
+                dist = out.extras["distortion"].mean()
+                normal = depth_normal_loss(
+                    out.extras["normals"], out.median_depth, view.camera, out.alpha
+                )
+                loss = loss + g.lambda_distortion * dist + g.lambda_normal * normal
+                terms["distortion"], terms["normal"] = float(dist.detach()), float(normal.detach())
         if self.joint is not None:
             f = self.cfg.features
-            maps = self.joint.level_maps(rendered, self.joint.encode(view.image))
+            with self._timed("encoders"):
+                encoded = self.joint.encode(view.image)
+            maps = self.joint.level_maps(rendered, encoded)
             pixels = self.joint.sample(rendered, f.num_pairs)
             if len(pixels) > 1:
                 mvr = None
                 if f.use_mvr:
-                    mvr = self.joint.cross_view(
-                        self.model,
-                        colors,
-                        per_g,
-                        view.w2c,
-                        view.camera,
-                        rendered,
-                        pixels,
-                        self.filter_3d,
-                        n_threads,
-                    )
-                feature_terms = self.joint.terms(maps, pixels, mvr)
-                loss = loss + self.joint.weighted(feature_terms)
+                    with self._timed("mvr"):  # render + encode at the nearby pose, matching
+                        mvr = self.joint.cross_view(
+                            self.model,
+                            colors,
+                            per_g,
+                            view.w2c,
+                            view.camera,
+                            rendered,
+                            pixels,
+                            self.filter_3d,
+                            n_threads,
+                        )
+                with self._timed("losses"):
+                    feature_terms = self.joint.terms(maps, pixels, mvr)
+                    loss = loss + self.joint.weighted(feature_terms)
                 terms.update({k: float(v.detach()) for k, v in feature_terms.items()})
 
         if not torch.isfinite(loss):
@@ -371,8 +389,10 @@ class Trainer:
             self.iteration += 1
             return {"skipped": 1.0, **terms}
         self.bad_steps = 0
-        loss.backward()
+        with self._timed("backward"):
+            loss.backward()
 
+        update_start = time.perf_counter()
         with torch.no_grad():
             if it < g.densify_until:
                 grad = out.means2d_grad()
@@ -409,6 +429,7 @@ class Trainer:
             self.update_filter()  # GoF keeps the filter current after densification ends
         if it1 < g.densify_until and it1 % g.opacity_reset_interval == 0:
             reset_opacity(self.model, self.optimizer, g.densify.opacity_reset_value)
+        self.section_seconds["update"] += time.perf_counter() - update_start  # Adam, densify
         self.iteration = it1
         terms["loss"] = float(loss.detach())
         terms["psnr"] = psnr(rgb, view.image)
@@ -519,6 +540,33 @@ class Trainer:
             meta["features"] = self.features.meta()
         save_checkpoint(model_dir / "scene.safetensors", tensors, meta)
 
+    def start_from_geometry(self, geometry_run: str | Path | None = None) -> None:
+        """Prepare a joint-phase run: copy ``geometry_run``'s checkpoint in (when given) and
+        check that the geometry phase is complete; ``train(resume=True)`` then continues."""
+        import shutil
+
+        if geometry_run is not None:
+            src = Path(geometry_run) / "checkpoints" / "latest.safetensors"
+            if not src.is_file():
+                raise InputError(
+                    "no checkpoint in the geometry run (checkpoints/latest.safetensors)",
+                    geometry_run,
+                )
+            self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
+            if src.resolve() != self.checkpoint_path.resolve():
+                tmp = self.checkpoint_path.with_name(self.checkpoint_path.name + ".copying")
+                shutil.copyfile(src, tmp)  # then rename: a killed copy is never read
+                tmp.replace(self.checkpoint_path)
+        if not self.checkpoint_path.is_file():
+            raise InputError("the joint phase needs a geometry run: give --init RUN", self.run_dir)
+        done = int(load_checkpoint(self.checkpoint_path)[1]["iteration"])
+        if done < self.g.iterations:
+            raise InputError(
+                f"the geometry phase ends at iteration {self.g.iterations} but this run stopped "
+                f"at {done}: finish it with --stage geometry --resume first",
+                self.checkpoint_path,
+            )
+
     # ---- the loop -------------------------------------------------------------------------
     def train(self, until: int | None = None, resume: bool = False, progress: bool = True) -> dict:
         """Train to iteration ``until`` (default: the end of both phases, total_iterations)."""
@@ -566,5 +614,6 @@ class Trainer:
             "iterations": self.iteration,
             "gaussians": len(self.model),
             "seconds": time.perf_counter() - t0,
+            "section_seconds": dict(self.section_seconds),
             "last": last,
         }

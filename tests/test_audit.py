@@ -1,0 +1,207 @@
+"""The privacy audit: the U-Net inverter, the disjoint view split, the storage check of
+private scene files, and the whole protocol (and its command) on tiny trained scenes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from synthetic import make_scene
+from test_train_features import GEOMETRY, _cfg
+
+from gsffs.audit import (
+    INPUT_KINDS,
+    UNetInverter,
+    audit_private_file,
+    audit_profile,
+    load_inverter,
+    run_audit,
+    save_inverter,
+    split_views,
+    train_inverter,
+)
+from gsffs.cli import main
+from gsffs.configs import apply_overrides
+from gsffs.data import load_scene
+from gsffs.data.synthetic_room import trajectory
+from gsffs.errors import InputError
+from gsffs.geometry import camera_center
+from gsffs.localize.private_scene import export_private
+from gsffs.model.gaussians import load_checkpoint, save_checkpoint
+from gsffs.model.scene_file import load_scene_model
+from gsffs.train.trainer import Trainer
+
+torch.set_num_threads(1)
+
+
+def _tiny_run(root, seed: int):
+    data = make_scene(root / f"data{seed}", n_views=8, seed=seed)
+    run = root / f"run{seed}"
+    Trainer(load_scene(data), _cfg(GEOMETRY + 6, seed=seed), run).train(progress=False)
+    return run
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Two tiny trained scenes with features (different Gaussians and colours)."""
+    root = tmp_path_factory.mktemp("audit")
+    return _tiny_run(root, 0), _tiny_run(root, 1)
+
+
+def _tiny_cfg(**extra):
+    return apply_overrides(audit_profile("tiny"), {"iterations": 6, "n_threads": 1, **extra})
+
+
+# ---- the inverter ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("size", [(16, 16), (21, 35), (7, 9)])
+def test_unet_maps_any_size_to_rgb(size):
+    torch.manual_seed(0)
+    net = UNetInverter(in_channels=5, width=4, depth=3)
+    with torch.no_grad():
+        y = net(torch.randn(2, 5, *size))
+    assert y.shape == (2, 3, *size)
+    assert float(y.min()) >= 0 and float(y.max()) <= 1
+    with pytest.raises(InputError):
+        net(torch.randn(1, 4, *size))  # wrong channel count
+
+
+def test_unet_overfits_one_image_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    h, w = 16, 20
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    image = torch.stack([xx, yy, (xx * 6).floor() % 2])  # gradients and stripes
+    # The map: a shuffled, scaled code of the image, as features would be.
+    code = torch.cat([3 * image.flip(0), 0.1 * torch.randn(2, h, w)])
+    net = UNetInverter(5, width=8, depth=2)
+    hist = train_inverter(
+        net, [code], [image], 150, batch_size=2, crop_size=16, lr=3e-3, flip=False,
+        log_interval=10,
+    )  # fmt: skip
+    assert hist.losses[-1] < 0.4 * hist.losses[0], hist.losses
+    save_inverter(tmp_path / "inv.safetensors", net, {"input_kind": "test"})
+    again, meta = load_inverter(tmp_path / "inv.safetensors")
+    assert meta["input_kind"] == "test"
+    with torch.no_grad():
+        assert torch.equal(net(code[None]), again(code[None]))  # weights and input stats kept
+
+
+# ---- the split -------------------------------------------------------------------------------
+
+
+def test_split_of_a_loop_is_disjoint_and_leaves_a_gap():
+    centers = camera_center(np.stack(trajectory(48)))
+    indices = list(range(48))
+    train, evalv, info = split_views(centers, indices, gap=0.2)
+    assert train and evalv
+    assert not set(train) & set(evalv)
+    assert set(train) | set(evalv) <= set(indices)
+    assert info["num_dropped_views"] == 48 - len(train) - len(evalv) > 0
+    # Every eval camera lies farther from every train camera than neighbouring loop cameras.
+    step = np.linalg.norm(centers[1] - centers[0])
+    gaps = np.linalg.norm(centers[train][:, None] - centers[evalv][None], axis=-1)
+    assert gaps.min() > 1.5 * step
+    # Two cameras still split (by rank) into one each.
+    a, b, _ = split_views(centers[:2], [0, 1], gap=0.9)
+    assert sorted(a + b) == [0, 1] and len(a) == len(b) == 1
+    with pytest.raises(InputError):
+        split_views(centers, [3])
+
+
+# ---- the storage check -----------------------------------------------------------------------
+
+
+def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
+    model = load_scene_model(runs[0])
+    path = tmp_path / "private.safetensors"
+    export_private(model, path)
+    clean = audit_private_file(path)
+    assert clean["ok"], clean["problems"]
+    assert clean["bytes_per_gaussian"] == 52  # 3 + 3 + 4 + 1 floats and 2 int32 labels
+    tensors, meta = load_checkpoint(path)
+    full, _ = load_checkpoint(model.path)
+
+    def tampered(name, extra_tensors, meta_=meta):
+        p = tmp_path / f"{name}.safetensors"
+        save_checkpoint(p, {**tensors, **extra_tensors}, meta_)
+        return audit_private_file(p)
+
+    colours = tampered("colours", {"sh_dc": full["gaussians.sh_dc"]})
+    assert not colours["ok"] and colours["forbidden_tensors"] == ["sh_dc"]
+    # An encoders.* name passes allowed_tensor; the encoder config check still catches it.
+    hidden = tampered("hidden", {"encoders.colours": full["gaussians.sh_dc"]})
+    assert not hidden["ok"] and not hidden["forbidden_tensors"]
+    assert any("encoder" in msg for msg in hidden["problems"])
+    soft = tampered("soft", {"labels.fine": torch.rand(meta["num_gaussians"], 6)})
+    assert not soft["ok"]
+    wrong_kind = tampered("kind", {}, {**meta, "kind": "gsffs.scene"})
+    assert not wrong_kind["ok"]
+
+
+# ---- the protocol ----------------------------------------------------------------------------
+
+
+def test_protocol_on_one_scene_writes_report_examples_and_weights(runs, tmp_path):
+    out = tmp_path / "audit"
+    report = run_audit([], runs[0], out, _tiny_cfg(), progress=False)
+    on_disk = json.loads((out / "audit.json").read_text())
+    assert set(on_disk) >= {"protocol", "config", "results", "storage", "comparison", "examples"}
+    assert set(on_disk["results"]) == set(INPUT_KINDS)
+    for kind, r in on_disk["results"].items():
+        assert np.isfinite(r["psnr"]) and 0 < r["psnr"] < 60, kind
+        assert -1 <= r["ssim"] <= 1 and r["lpips"] is None
+        assert len(r["per_image"]) == on_disk["protocol"]["eval_scene"]["num_views"]
+        load_inverter(out / "inverters" / f"{kind}.safetensors")
+    split = on_disk["protocol"]["split"]
+    assert split and not set(split["train_views"]) & set(split["eval_views"])
+    assert on_disk["storage_ok"] and report["comparison"]["target_gap_db"] == 4.0
+    k = on_disk["results"]["labels"]["channels"] // 2
+    assert k == 6 and on_disk["results"]["features"]["channels"] == 32  # 2 levels x (K, D)
+    md = (out / "audit.md").read_text()
+    assert "PSNR" in md and "LPIPS" in md and "## Storage" in md
+    assert len(on_disk["examples"]) == 2
+    for png in on_disk["examples"]:
+        with Image.open(png) as im:
+            assert im.size == (3 * 64, 48)  # original | from features | from labels
+
+
+def test_command_held_out_scene_and_train_equals_eval(runs, tmp_path, capsys):
+    common = ["--profile", "tiny", "--set", "iterations=4", "--set", "n_threads=1", "--quiet"]
+    out = tmp_path / "held_out"
+    args = ["privacy-audit", "--train-scenes", str(runs[1]), "--eval-scene", str(runs[0])]
+    assert main([*args, "--out", str(out), *common, "--set", "kinds=features,labels"]) == 0
+    report = json.loads((out / "audit.json").read_text())
+    assert report["protocol"]["mode"] == "held-out scene" and report["protocol"]["split"] is None
+    assert [s["name"] for s in report["protocol"]["train_scenes"]] == ["run1"]
+    assert set(report["results"]) == {"features", "labels"}
+    assert set(report["storage"]) == {"run0", "run1"}
+    # The eval run among the training runs: its views are split, the other run trains too.
+    out2 = tmp_path / "mixed"
+    args = ["privacy-audit", "--train-scenes", str(runs[1]), str(runs[0])]
+    assert main([*args, "--eval-scene", str(runs[0]), "--out", str(out2), *common]) == 0
+    mixed = json.loads((out2 / "audit.json").read_text())
+    assert mixed["protocol"]["split"] is not None
+    assert [s["name"] for s in mixed["protocol"]["train_scenes"]] == ["run1", "run0"]
+    assert "PSNR" in capsys.readouterr().out
+    # --train-scenes alone has no held-out scene.
+    assert main(["privacy-audit", "--train-scenes", str(runs[1]), "--out", str(out2)]) == 2
+
+
+def test_command_without_scenes_trains_and_audits_the_room_family(tmp_path):
+    out = tmp_path / "family"
+    common = ["--profile", "tiny", "--set", "n_threads=1", "--quiet", "--out", str(out)]
+    kinds = ["--set", "iterations=3", "--set", "kinds=labels", "--set", "num_examples=1"]
+    assert main(["privacy-audit", *common, *kinds]) == 0
+    report = json.loads((out / "audit.json").read_text())
+    assert report["protocol"]["mode"] == "held-out scene"
+    assert report["protocol"]["eval_scene"]["name"] == "room_seed0_run"
+    assert [s["name"] for s in report["protocol"]["train_scenes"]] == ["room_seed1_run"]
+    model = out / "scenes" / "room_seed0" / "run" / "model" / "scene.safetensors"
+    stamp = model.stat().st_mtime_ns
+    # A second call reuses the trained rooms (the family resumes, it does not retrain).
+    assert main(["privacy-audit", *common, *kinds]) == 0
+    assert model.stat().st_mtime_ns == stamp

@@ -1,0 +1,97 @@
+"""GSFFs-PR Feature and Privacy on a small scene trained in the test (geometry + joint phase):
+both refinements bring a perturbed pose at least 3x closer to the truth, and the private scene
+localizes as well as the in-memory private view of the full model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from synthetic import make_scene
+
+from gsffs.configs import apply_overrides
+from gsffs.data import load_scene
+from gsffs.geometry import rotation_error_deg, se3_exp, translation_error
+from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
+from gsffs.localize.private_scene import PrivateScene, export_private
+from gsffs.model.scene_file import load_scene_model
+from gsffs.train.config import profile
+from gsffs.train.trainer import Trainer
+
+GEOMETRY, TOTAL = 200, 360
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    data = make_scene(root / "data", n_views=12, width=96, height=72)
+    cfg = apply_overrides(
+        profile("cpu"),
+        {
+            "geometry.iterations": GEOMETRY,
+            "total_iterations": TOTAL,
+            "geometry.downscale_until": 20,
+            "geometry.densify_from": 30,
+            "geometry.densify_interval": 30,
+            "geometry.densify_interval_late": 30,
+            "geometry.densify_until": 150,
+            "geometry.render_mode": "ewa",
+            "preview_interval": 0,
+            "checkpoint_interval": 1000,
+            "n_threads": 1,
+            "features.coarse_resolution": 32,
+            "features.fine_resolution": 64,
+            "features.num_classes": 8,
+            "features.num_pairs": 256,
+        },
+    )
+    scene = load_scene(data)
+    Trainer(scene, cfg, root / "run").train(progress=False)
+    model = load_scene_model(root / "run")
+    export_private(model, root / "private.safetensors")
+    return scene, model, PrivateScene.load(root / "private.safetensors")
+
+
+def _perturb(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.ndarray:
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.randn(3, generator=g, dtype=torch.float64)
+    direction = torch.randn(3, generator=g, dtype=torch.float64)
+    xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
+    return se3_exp(xi).numpy() @ w2c
+
+
+def _errors(localizer: Localizer, scene, deg: float = 4.0, shift: float = 0.06):
+    """Median rotation / translation error before and after refinement over the queries."""
+    dist = scene.scale_facts()["median_camera_distance"]
+    before, after = [], []
+    for k, i in enumerate(scene.split("query")):
+        gt = scene.w2c[i]
+        init = _perturb(gt, deg, shift * dist, seed=k)
+        result, info = localizer.localize(i, [init])
+        assert info["seconds"] > 0 and info["levels"], info
+        before.append((rotation_error_deg(init, gt), translation_error(init, gt)))
+        after.append((rotation_error_deg(result.w2c, gt), translation_error(result.w2c, gt)))
+    return np.median(before, 0), np.median(after, 0)
+
+
+@pytest.mark.parametrize("mode", ["feature", "privacy"])
+def test_refinement_reduces_the_pose_error_3x(trained, mode):
+    scene, model, private = trained
+    source = model if mode == "feature" else private
+    localizer = Localizer(source, scene, mode, LOCALIZE_PROFILES["cpu"], n_threads=1)
+    (r0, t0), (r1, t1) = _errors(localizer, scene)
+    assert r1 < r0 / 3 and t1 < t0 / 3, (mode, r0, r1, t0, t1)
+
+
+def test_private_file_and_in_memory_private_view_agree(trained):
+    """Localizing from the exported file = from the full model in privacy mode (the export
+    loses nothing the privacy pipeline needs)."""
+    scene, model, private = trained
+    i = scene.split("query")[0]
+    init = _perturb(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 7)
+    cfg = LOCALIZE_PROFILES["cpu"]
+    a, _ = Localizer(private, scene, "privacy", cfg, n_threads=1).localize(i, [init])
+    b, _ = Localizer(model, scene, "privacy", cfg, n_threads=1).localize(i, [init])
+    assert np.allclose(a.w2c, b.w2c, atol=1e-5)
