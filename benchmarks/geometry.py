@@ -144,9 +144,10 @@ def main() -> int:
         "overrides": args.overrides,
         "rows": rows,
     }
+    from gsffs.atomic import write_json_atomic, write_text_atomic
+
     out_json = Path(args.json)
-    out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(report, indent=2) + "\n")
+    write_json_atomic(out_json, report)
     md = [
         "| mode | iterations | train (s) | Gaussians | peak RSS (MiB) | query PSNR | query SSIM |",
         "| --- | --- | --- | --- | --- | --- | --- |",
@@ -162,9 +163,13 @@ def main() -> int:
             f"{r['peak_rss_mib']:.0f} | {r['query_psnr']:.2f} | {r['query_ssim']:.3f} |"
         )
     table = "\n".join(md)
-    out_json.with_suffix(".md").write_text(
+    sheets = ", ".join(f"`{Path(r['sheet']).name}` ({r['mode']})" for r in rows)
+    write_text_atomic(
+        out_json.with_suffix(".md"),
         f"Geometry benchmark: {args.data} at 1/{args.downscale:g} ({rows[0]['resolution']}), "
-        f"cpu profile, {rows[0]['num_query']} query views.\n\n{table}\n"
+        f"cpu profile, geometry phase only, {rows[0]['num_query']} query views (held out of "
+        f"training), each mode trained in its own process.\n\n{table}\n\n"
+        f"Query views, real | render | depth | normals: {sheets}.\n",
     )
     print(table)
     return 0

@@ -86,3 +86,29 @@ def make_scene(
         "\n".join(n for n in names if n not in names[1::4]) + "\n"
     )
     return root
+
+
+# Short training schedules for tests: densify often, no previews, checkpoints only at the end.
+SHORT_GEOMETRY = {
+    "geometry.downscale_until": 20,
+    "geometry.densify_from": 30,
+    "geometry.densify_interval": 30,
+    "geometry.densify_interval_late": 30,
+    "geometry.densify_until": 150,
+    "geometry.render_mode": "ewa",
+    "preview_interval": 0,
+    "checkpoint_interval": 1000,
+}
+
+
+def perturb_pose(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.ndarray:
+    """``w2c`` moved by ``shift`` (scene units) and rotated by ``deg`` about random axes."""
+    import math
+
+    from gsffs.geometry import se3_exp
+
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.randn(3, generator=g, dtype=torch.float64)
+    direction = torch.randn(3, generator=g, dtype=torch.float64)
+    xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
+    return se3_exp(xi).numpy() @ w2c

@@ -4,16 +4,13 @@ localizes as well as the in-memory private view of the full model."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
-import torch
-from synthetic import make_scene
+from synthetic import SHORT_GEOMETRY, make_scene, perturb_pose
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.geometry import rotation_error_deg, se3_exp, translation_error
+from gsffs.geometry import rotation_error_deg, translation_error
 from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
 from gsffs.localize.private_scene import PrivateScene, export_private
 from gsffs.model.scene_file import load_scene_model
@@ -30,16 +27,9 @@ def trained(tmp_path_factory):
     cfg = apply_overrides(
         profile("cpu"),
         {
+            **SHORT_GEOMETRY,
             "geometry.iterations": GEOMETRY,
             "total_iterations": TOTAL,
-            "geometry.downscale_until": 20,
-            "geometry.densify_from": 30,
-            "geometry.densify_interval": 30,
-            "geometry.densify_interval_late": 30,
-            "geometry.densify_until": 150,
-            "geometry.render_mode": "ewa",
-            "preview_interval": 0,
-            "checkpoint_interval": 1000,
             "n_threads": 1,
             "features.coarse_resolution": 32,
             "features.fine_resolution": 64,
@@ -54,21 +44,13 @@ def trained(tmp_path_factory):
     return scene, model, PrivateScene.load(root / "private.safetensors")
 
 
-def _perturb(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.ndarray:
-    g = torch.Generator().manual_seed(seed)
-    axis = torch.randn(3, generator=g, dtype=torch.float64)
-    direction = torch.randn(3, generator=g, dtype=torch.float64)
-    xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
-    return se3_exp(xi).numpy() @ w2c
-
-
 def _errors(localizer: Localizer, scene, deg: float = 4.0, shift: float = 0.06):
     """Median rotation / translation error before and after refinement over the queries."""
     dist = scene.scale_facts()["median_camera_distance"]
     before, after = [], []
     for k, i in enumerate(scene.split("query")):
         gt = scene.w2c[i]
-        init = _perturb(gt, deg, shift * dist, seed=k)
+        init = perturb_pose(gt, deg, shift * dist, seed=k)
         result, info = localizer.localize(i, [init])
         assert info["seconds"] > 0 and info["levels"], info
         before.append((rotation_error_deg(init, gt), translation_error(init, gt)))
@@ -90,7 +72,7 @@ def test_private_file_and_in_memory_private_view_agree(trained):
     loses nothing the privacy pipeline needs)."""
     scene, model, private = trained
     i = scene.split("query")[0]
-    init = _perturb(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 7)
+    init = perturb_pose(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 7)
     cfg = LOCALIZE_PROFILES["cpu"]
     a, _ = Localizer(private, scene, "privacy", cfg, n_threads=1).localize(i, [init])
     b, _ = Localizer(model, scene, "privacy", cfg, n_threads=1).localize(i, [init])

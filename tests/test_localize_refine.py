@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
-from synthetic import make_scene
+from synthetic import SHORT_GEOMETRY, make_scene, perturb_pose
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.geometry import rotation_error_deg, se3_exp, translation_error
+from gsffs.geometry import rotation_error_deg, translation_error
 from gsffs.localize.objectives import photometric_objective
 from gsffs.localize.refine import Level, refine_pose, scene_bounds
 from gsffs.model.scene_file import load_scene_model
@@ -26,29 +24,14 @@ def trained(tmp_path_factory):
     cfg = apply_overrides(
         profile("cpu"),
         {
+            **SHORT_GEOMETRY,
             "geometry.iterations": 200,
             "total_iterations": 200,
-            "geometry.downscale_until": 20,
-            "geometry.densify_from": 30,
-            "geometry.densify_interval": 30,
-            "geometry.densify_interval_late": 30,
-            "geometry.densify_until": 150,
-            "geometry.render_mode": "ewa",
-            "preview_interval": 0,
-            "checkpoint_interval": 1000,
         },
     )
     scene = load_scene(data)
     Trainer(scene, cfg, root / "run").train(progress=False)
     return scene, load_scene_model(root / "run")
-
-
-def _perturb(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.ndarray:
-    g = torch.Generator().manual_seed(seed)
-    axis = torch.randn(3, generator=g, dtype=torch.float64)
-    direction = torch.randn(3, generator=g, dtype=torch.float64)
-    xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
-    return se3_exp(xi).numpy() @ w2c
 
 
 def test_photometric_refinement_reduces_pose_error(trained):
@@ -57,7 +40,7 @@ def test_photometric_refinement_reduces_pose_error(trained):
     bounds = scene_bounds(scene.centers[scene.split("mapping")])
     for k, i in enumerate(scene.split("query")):
         gt = scene.w2c[i]
-        init = _perturb(gt, deg=3.0, shift=0.05 * dist, seed=k)
+        init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=k)
         image = torch.from_numpy(scene.load_image(i))
         centre = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
         obj = photometric_objective(model, image, scene.cameras[i], centre)

@@ -119,12 +119,13 @@ def profile(name: str) -> TrainConfig:
         # The geometry phase is one fifth of the paper's. The GoF regularisers start two thirds
         # into it instead of at its end, so that a geometry-only run is GoF-regularised too
         # (the paper switches them on together with the feature losses, at 15k of 50k).
-        # The joint phase is 3k iterations, not 7k in proportion: a joint step costs ~5 geometry
-        # steps on a CPU (two encoder passes with backward, four renders) and the phase must
-        # fit 40 minutes on fox at 135x240. The triplanes are 128 / 512 instead of 256 / 1024:
+        # The joint phase is 1k iterations, not 7k in proportion: a joint step costs ~10
+        # geometry steps on a CPU (~2 s on fox at 135x240 with 70k Gaussians, 2 threads: two
+        # triplane encodings of every Gaussian with backward, four renders, two encoder passes)
+        # and the phase must fit 40 minutes. The triplanes are 128 / 512 instead of 256 / 1024:
         # at 1/8 resolution a 1024^2 plane is finer than any Gaussian's footprint, and Adam and
         # the TV term over 53M plane cells alone cost ~0.8 s per step here (13M cells: ~0.2 s).
-        cfg = scaled_profile(3_000, 6_000)
+        cfg = scaled_profile(3_000, 4_000)
         cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
         return cfg
     from gsffs.errors import InputError
