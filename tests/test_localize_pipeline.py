@@ -17,7 +17,7 @@ from gsffs.model.scene_file import load_scene_model
 from gsffs.train.config import profile
 from gsffs.train.trainer import Trainer
 
-GEOMETRY, TOTAL = 200, 360
+GEOMETRY, TOTAL = 200, 700
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def trained(tmp_path_factory):
     return scene, model, PrivateScene.load(root / "private.safetensors")
 
 
-def _errors(localizer: Localizer, scene, deg: float = 4.0, shift: float = 0.06):
+def _errors(localizer: Localizer, scene, deg: float = 5.0, shift: float = 0.08):
     """Median rotation / translation error before and after refinement over the queries."""
     dist = scene.scale_facts()["median_camera_distance"]
     before, after = [], []
