@@ -20,8 +20,21 @@ from gsffs.train.trainer import Trainer
 GEOMETRY, TOTAL = 200, 700
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_numba_thread():
+    """One numba thread for this module: parallel kernels may sum in a scheduling-dependent
+    order, and a few hundred training steps amplify such float differences into visibly
+    different scenes (a privacy refinement once ended at 4.0 deg instead of ~1 deg in CI)."""
+    import numba
+
+    saved = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(saved)
+
+
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(tmp_path_factory, one_numba_thread):
     root = tmp_path_factory.mktemp("pipeline")
     data = make_scene(root / "data", n_views=12, width=96, height=72)
     cfg = apply_overrides(
