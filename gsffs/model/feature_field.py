@@ -73,7 +73,11 @@ class FeatureField(torch.nn.Module):
         enc_opts = {"backbone": cfg.backbone, "dim": cfg.dim, "num_classes": cfg.num_classes}
         if cfg.backbone == "dinov2":
             enc_opts["dinov2_source"] = cfg.dinov2_source
-        encoders = FeatureEncoders(**enc_opts)
+        # The encoders' layers initialise from torch's global generator: seed it here (and
+        # restore it after) so a run's result depends on its seed, not on what ran before.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            encoders = FeatureEncoders(**enc_opts)
         field_ = cls(cfg, triplanes, encoders, {})
         with torch.no_grad():
             for lv in cfg.levels:
