@@ -24,16 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from common import peak_rss_mib
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "fox"
 SECTIONS = ("render", "encoders", "mvr", "losses", "backward", "update")
-
-
-def _peak_rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def run_joint(args: argparse.Namespace) -> dict:
@@ -79,7 +74,7 @@ def run_joint(args: argparse.Namespace) -> dict:
         "ms_per_iteration": 1000 * joint_seconds / max(joint_iterations, 1),
         "ms_per_iteration_split": per_iteration,
         "gaussians": result["gaussians"],
-        "peak_rss_mib": _peak_rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "agreement": agree,
         "renders": renders,
         "resolution": f"{scene.cameras[0].width}x{scene.cameras[0].height}",

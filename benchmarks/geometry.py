@@ -18,15 +18,10 @@ import sys
 import time
 from pathlib import Path
 
+from common import peak_rss_mib
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "fox"
-
-
-def _peak_rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def contact_sheet(model, scene, indices: list[int], path: Path) -> None:
@@ -79,7 +74,7 @@ def run_one(
         "iterations": result["iterations"],
         "train_seconds": train_s,
         "gaussians": result["gaussians"],
-        "peak_rss_mib": _peak_rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "query_psnr": nvs["mean_psnr"],
         "query_ssim": nvs["mean_ssim"],
         "num_query": nvs["num_images"],

@@ -33,16 +33,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import peak_rss_mib
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_RECORD = "benchmark_train.json"  # written into the run folder this benchmark trains
-
-
-def _peak_rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def _set_threads(threads: int | None) -> int:
@@ -89,7 +83,7 @@ def train_child(data: str, fmt: str, run: str, downscale: float, quick: bool, se
         "loop_seconds": result["seconds"],
         "iterations": result["iterations"],
         "gaussians": result["gaussians"],
-        "peak_rss_mib": _peak_rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "profile": "quick (demo schedule)" if quick else "cpu",
         "downscale": cfg.image_downscale,
         "overrides": sets,

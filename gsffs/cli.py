@@ -138,6 +138,18 @@ def scene_info(args: argparse.Namespace) -> int:
 # ---- train / render / eval-nvs ----------------------------------------------------------
 
 
+def _add_set_option(p: argparse.ArgumentParser, help_text: str) -> None:
+    """The repeatable ``--set KEY=VALUE`` config override (collected into ``overrides``)."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"{help_text} (repeatable)",
+    )
+
+
 def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="scene folder or file")
     p.add_argument("--format", default="auto", help="scene format (default: auto)")
@@ -162,14 +174,7 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--downscale", type=float, default=None, help="working resolution = native / F")
     p.add_argument("--config", default=None, help="YAML file of config overrides")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config field, e.g. --set geometry.iterations=500 (repeatable)",
-    )
+    _add_set_option(p, "override one config field, e.g. --set geometry.iterations=500")
     p.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -508,14 +513,7 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--profile", default="default", choices=["default", "tiny"], help="named audit config"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override an audit setting, e.g. --set iterations=2000 --set family.plan=full",
-    )
+    _add_set_option(p, "override an audit setting, e.g. --set iterations=2000")
     p.add_argument("--quiet", action="store_true")
 
 

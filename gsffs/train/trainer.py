@@ -392,44 +392,43 @@ class Trainer:
         with self._timed("backward"):
             loss.backward()
 
-        update_start = time.perf_counter()
-        with torch.no_grad():
-            if it < g.densify_until:
-                grad = out.means2d_grad()
-                if grad is not None:
-                    self.stats.update(grad, out.radii, out.width, out.height)
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if self.joint is not None:
-            self.joint.update_prototypes(per_g)
+        with self._timed("update"):  # Adam, prototypes, densification, 3D filter
+            with torch.no_grad():
+                if it < g.densify_until:
+                    grad = out.means2d_grad()
+                    if grad is not None:
+                        self.stats.update(grad, out.radii, out.width, out.height)
+            self.optimizer.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.joint is not None:
+                self.joint.update_prototypes(per_g)
 
-        it1 = it + 1
-        if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
-            prune_large = it1 > g.opacity_reset_interval
-            old_means = self.model.means.detach().clone()
-            # Right after an opacity reset every opacity is low: give them one interval to
-            # recover before pruning by opacity (3DGS's 100 iterations at the paper's scale).
-            last_reset = (it1 - 1) // g.opacity_reset_interval * g.opacity_reset_interval
-            recovered = last_reset == 0 or it1 - last_reset > self._densify_interval(it1)
-            densify_and_prune(
-                self.model,
-                self.optimizer,
-                self.stats,
-                g.densify,
-                self.extent,
-                prune_large,
-                self.generator,
-                prune_transparent=recovered,
-            )
-            if self.features is not None:  # densifying in the joint phase: carry the labels over
-                for protos in self.features.prototypes.values():
-                    protos.relabel(self.model.means.detach(), old_means)
-            self.update_filter()
-        elif it1 % 100 == 0 and it1 >= g.densify_until:
-            self.update_filter()  # GoF keeps the filter current after densification ends
-        if it1 < g.densify_until and it1 % g.opacity_reset_interval == 0:
-            reset_opacity(self.model, self.optimizer, g.densify.opacity_reset_value)
-        self.section_seconds["update"] += time.perf_counter() - update_start  # Adam, densify
+            it1 = it + 1
+            if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
+                prune_large = it1 > g.opacity_reset_interval
+                old_means = self.model.means.detach().clone()
+                # Right after an opacity reset every opacity is low: give them one interval to
+                # recover before pruning by opacity (3DGS's 100 iterations at the paper's scale).
+                last_reset = (it1 - 1) // g.opacity_reset_interval * g.opacity_reset_interval
+                recovered = last_reset == 0 or it1 - last_reset > self._densify_interval(it1)
+                densify_and_prune(
+                    self.model,
+                    self.optimizer,
+                    self.stats,
+                    g.densify,
+                    self.extent,
+                    prune_large,
+                    self.generator,
+                    prune_transparent=recovered,
+                )
+                if self.features is not None:  # densified in the joint phase: carry labels over
+                    for protos in self.features.prototypes.values():
+                        protos.relabel(self.model.means.detach(), old_means)
+                self.update_filter()
+            elif it1 % 100 == 0 and it1 >= g.densify_until:
+                self.update_filter()  # GoF keeps the filter current after densification ends
+            if it1 < g.densify_until and it1 % g.opacity_reset_interval == 0:
+                reset_opacity(self.model, self.optimizer, g.densify.opacity_reset_value)
         self.iteration = it1
         terms["loss"] = float(loss.detach())
         terms["psnr"] = psnr(rgb, view.image)
