@@ -85,7 +85,7 @@ QUICK = DemoPlan(
         "checkpoint_interval": 200,
         "preview_interval": 0,
     },
-    {"coarse_steps": 40, "fine_steps": 40},
+    {},
 )
 
 

@@ -1,6 +1,7 @@
 """GSFFs-PR Feature and Privacy on a small scene trained in the test (geometry + joint phase):
 feature refinement brings a perturbed pose at least 3x closer to the truth, privacy refinement
-closer, and the private scene localizes as the in-memory private view of the full model."""
+3x in rotation and 2x in translation, and the private scene localizes as the in-memory
+private view of the full model."""
 
 from __future__ import annotations
 
@@ -78,13 +79,13 @@ def test_feature_refinement_reduces_the_pose_error_3x(trained):
 
 
 def test_privacy_refinement_reduces_the_pose_error(trained):
-    """From the private file. Only "reduces": on this tiny scene the label objective reaches
-    3x for some initialisations (5 -> 1.2 deg) and not for others (5 -> 4.0 deg), depending on
-    the test order before the encoders were seeded; 3x is not robust here yet."""
+    """From the private file: rotation 3x closer, translation 2x (measured with the cpu
+    profile's L-BFGS: 5.0 -> 1.5 deg, 0.241 -> 0.107; more steps do not help, the optimiser
+    has converged: 8 labels at 96x72 after 500 joint iterations bound the precision)."""
     scene, _, private = trained
     localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
     (r0, t0), (r1, t1) = _errors(localizer, scene)
-    assert r1 < r0 and t1 < t0, (r0, r1, t0, t1)
+    assert r1 < r0 / 3 and t1 < t0 / 2, (r0, r1, t0, t1)
 
 
 def test_private_file_and_in_memory_private_view_agree(trained):

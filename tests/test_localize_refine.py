@@ -34,7 +34,12 @@ def trained(tmp_path_factory):
     return scene, load_scene_model(root / "run")
 
 
-def test_photometric_refinement_reduces_pose_error(trained):
+# (optimizer, steps, lr): Adam as in the paper; L-BFGS (the cpu profile's) in fewer iterations
+OPTIMIZERS = [("adam", 150, 0.5), ("lbfgs", 40, 1.0)]
+
+
+@pytest.mark.parametrize("optimizer, steps, lr", OPTIMIZERS)
+def test_photometric_refinement_reduces_pose_error(trained, optimizer, steps, lr):
     scene, model = trained
     dist = scene.scale_facts()["median_camera_distance"]
     bounds = scene_bounds(scene.centers[scene.split("mapping")])
@@ -44,7 +49,7 @@ def test_photometric_refinement_reduces_pose_error(trained):
         image = torch.from_numpy(scene.load_image(i))
         centre = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
         obj = photometric_objective(model, image, scene.cameras[i], centre)
-        res = refine_pose(init, [Level("rgb", obj, 150, 0.5)], dist, bounds)
+        res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, bounds, optimizer=optimizer)
         r0, r1 = rotation_error_deg(init, gt), rotation_error_deg(res.w2c, gt)
         t0, t1 = translation_error(init, gt), translation_error(res.w2c, gt)
         assert r1 < r0 / 3 and t1 < t0 / 3, (k, r0, r1, t0, t1, res.status)
@@ -52,19 +57,21 @@ def test_photometric_refinement_reduces_pose_error(trained):
         assert res.levels[0]["ms_per_step"] > 0
 
 
-def test_non_finite_loss_is_reported_and_the_start_kept(trained):
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_non_finite_loss_is_reported_and_the_start_kept(trained, optimizer):
     scene, _ = trained
     i = scene.split("query")[0]
 
     def broken(w2c: torch.Tensor) -> torch.Tensor:
         return w2c.sum() * float("nan")
 
-    res = refine_pose(scene.w2c[i], [Level("x", broken, 10, 0.1)], 1.0)
+    res = refine_pose(scene.w2c[i], [Level("x", broken, 10, 0.1)], 1.0, optimizer=optimizer)
     assert res.status.startswith("diverged")
     assert np.allclose(res.w2c, scene.w2c[i], atol=1e-6)
 
 
-def test_leaving_the_scene_stops_the_level(trained):
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_leaving_the_scene_stops_the_level(trained, optimizer):
     scene, _ = trained
     i = scene.split("query")[0]
 
@@ -72,6 +79,17 @@ def test_leaving_the_scene_stops_the_level(trained):
         return -w2c[:3, 3].norm()  # rewards moving the camera away without bound
 
     tiny = (scene.centers.min(0) - 0.01, scene.centers.max(0) + 0.01)
-    res = refine_pose(scene.w2c[i], [Level("x", push_away, 500, 5.0)], 1.0, tiny)
+    res = refine_pose(
+        scene.w2c[i], [Level("x", push_away, 500, 5.0)], 1.0, tiny, optimizer=optimizer
+    )
     assert res.status == "diverged: camera left the scene bounds"
     assert res.levels[0]["steps"] < 500
+    # The pose returned is the best one seen inside the bounds.
+    centre = -res.w2c[:3, :3].T @ res.w2c[:3, 3]
+    assert np.all(centre >= tiny[0]) and np.all(centre <= tiny[1])
+
+
+def test_unknown_optimizer_is_refused(trained):
+    scene, _ = trained
+    with pytest.raises(ValueError, match="optimizer must be one of"):
+        refine_pose(scene.w2c[0], [], 1.0, optimizer="sgd")

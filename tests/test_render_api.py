@@ -120,7 +120,7 @@ def _gradcheck_scene():
     return means, quats, scales, opac, ch
 
 
-GC_CAM = (30.0, 28.0, 17.3, 11.6, 32, 24)  # 2 x 2 tiles, off-centre principal point
+GC_CAM = (30.0, 28.0, 17.3, 11.6, 32, 24)  # 2 x 2 tiles of 16 px, off-centre principal point
 
 
 @pytest.mark.parametrize(
@@ -134,9 +134,9 @@ def test_gradcheck_full_pipeline(backend, mode):
     h, w = GC_CAM[5], GC_CAM[4]
     wr = torch.randn(h, w, 2, generator=gen, dtype=torch.float64)
     wa, wd, wm = (torch.randn(h, w, generator=gen, dtype=torch.float64) for _ in range(3))
-    kw = {}
+    kw = dict(tile_size=16)
     if mode != "classic":
-        kw = dict(
+        kw.update(
             antialiased=True, filter_3d=torch.tensor([0.02, 0.05, 0.01, 0.03], dtype=torch.float64)
         )
 
@@ -162,6 +162,25 @@ def test_gradcheck_full_pipeline(backend, mode):
     xi = torch.tensor([0.01, -0.02, 0.015, 0.01, 0.02, -0.01], dtype=torch.float64)
     inputs = [x.clone().requires_grad_(True) for x in (*base, xi)]
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["ewa", "gof"])
+def test_tile_size_changes_only_the_speed(mode):
+    """Tiles of 16, 8 and 5 px (not dividing the image) give the same maps and gradients
+    (up to float32 rounding: a tile's vectorised loop and its scalar remainder round
+    differently, which can flip a threshold test at a rare pixel)."""
+    means, quats, scales, opac, ch = _mixed_scene(seed=4)
+    outs = []
+    for tile in (16, 8, 5):
+        m = means.clone().requires_grad_(True)
+        out = rasterize(m, quats, scales, opac, ch, _pose(3, torch.float32), CAM, mode=mode,
+                        tile_size=tile)  # fmt: skip
+        (out.render.sum() + out.alpha.sum()).backward()
+        outs.append((out.render.detach(), out.alpha.detach(), out.depth.detach(), m.grad))
+    for other in outs[1:]:
+        for a, b in zip(outs[0], other, strict=True):
+            off = (a - b).abs() > 1e-3 * a.abs().max()
+            assert off.float().mean() < 0.005, off.float().mean()
 
 
 def test_view_space_gradient_retained():
@@ -348,6 +367,8 @@ def test_bad_arguments_other_than_tensors():
         rasterize(camera=CAM, filter_3d=-torch.ones(100), **kw)
     with pytest.raises(InputError, match="near/far"):
         rasterize(camera=CAM, near=0.0, **kw)
+    with pytest.raises(InputError, match="tile_size: expected a positive int"):
+        rasterize(camera=CAM, tile_size=0, **kw)
     with pytest.raises(InputError, match="xi: expected a \\[6\\] tensor"):
         render_at_twist(torch.zeros(3), camera=CAM, **kw)
 

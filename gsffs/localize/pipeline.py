@@ -40,6 +40,7 @@ class LocalizeConfig:
     min_alpha: float = 0.5
     patience: int = 40
     top_k: int = 1  # retrieved starts; the lowest final loss wins
+    optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
     retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
 
 
@@ -47,8 +48,10 @@ LOCALIZE_PROFILES = {
     "7scenes": LocalizeConfig(),
     "cambridge": LocalizeConfig(150, 300, 0.5, 0.2),
     "indoor6": LocalizeConfig(150, 300, 0.3, 0.2),
-    # Fewer steps with larger ones: a retrieval start can be 10-20 degrees off.
-    "cpu": LocalizeConfig(60, 80, 1.0, 0.3, photometric_steps=100, photometric_lr=0.5),
+    # L-BFGS: ~3x fewer renders than Adam for the same errors on fox (gsffs.localize.refine).
+    "cpu": LocalizeConfig(
+        20, 30, 1.0, 1.0, photometric_steps=40, photometric_lr=1.0, optimizer="lbfgs"
+    ),
 }
 
 
@@ -185,6 +188,7 @@ class Localizer:
                 self.bounds,
                 self.cfg.patience,
                 on_step,
+                self.cfg.optimizer,
             )
             for w2c in starts
         ]

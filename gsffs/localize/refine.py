@@ -1,9 +1,10 @@
 """Pose refinement on SE(3) through the differentiable rasterizer (paper sec. 3.3 / 4).
 
 The pose is a world-to-camera T updated by left multiplication, T <- exp(xi) T with
-xi = (rho, theta) (METHOD_NOTES 4, MonoGS / pixloc), folded into T and reset to zero after
-every Adam step. Levels run in order (coarse, then fine), each with its own objective, step
-count and learning rate.
+xi = (rho, theta) (METHOD_NOTES 4, MonoGS / pixloc). Levels run in order (coarse, then fine),
+each with its own objective, step count and learning rate. Two optimisers: Adam as in the
+paper (xi folded into T and reset to zero after every step), and L-BFGS with a line search
+(xi relative to the level's start), the cpu profile's choice: it needs ~3x fewer renders.
 
 Step size. The paper's learning rates (coarse/fine 0.2/0.1 on 7-Scenes, 0.5/0.2 on
 Cambridge) cannot be plain Adam rates on radians (0.2 rad = 11 degrees per step). We optimise
@@ -13,7 +14,8 @@ learning rate fits both (METHOD_NOTES 3: translation gradients are 10-50x smalle
 rotation ones otherwise) and the paper's values mean ~0.1 degree steps.
 
 Robustness: a NaN loss or a camera leaving the scene's bounds ends the level ("diverged"),
-and so does a loss that has not improved on its best for ``patience`` steps ("stalled");
+and so does a loss that has not improved on its best for ``patience`` evaluations
+("stalled");
 the best pose seen is kept and returned with a per-query status.
 """
 
@@ -30,6 +32,7 @@ import torch
 from gsffs.geometry.se3 import se3_exp
 
 STEP_UNIT = 0.01
+OPTIMIZERS = ("adam", "lbfgs")
 
 # objective(w2c [4,4] tensor, differentiable) -> scalar loss tensor
 Objective = Callable[[torch.Tensor], torch.Tensor]
@@ -39,7 +42,7 @@ Objective = Callable[[torch.Tensor], torch.Tensor]
 class Level:
     name: str
     objective: Objective
-    steps: int
+    steps: int  # Adam: steps; L-BFGS: iterations (at most 1.25x as many evaluations)
     lr: float
 
 
@@ -52,6 +55,112 @@ class RefineResult:
     levels: list[dict] = field(default_factory=list)  # per level: steps, ms_per_step, losses
 
 
+class _Stop(Exception):
+    """Ends a level early; the message is the level's status."""
+
+
+class _Tracker:
+    """Every objective evaluation of a level: best pose, patience, bounds, progress."""
+
+    def __init__(self, level: Level, bounds, patience: int, on_step) -> None:
+        self.level, self.bounds, self.patience, self.on_step = level, bounds, patience, on_step
+        self.best_loss, self.best_pose = math.inf, None
+        self.losses: list[float] = []
+        self.evaluations, self.since_best = 0, 0
+
+    def outside(self, pose: torch.Tensor) -> bool:
+        return self.bounds is not None and not _inside(pose.detach(), self.bounds)
+
+    def evaluate(self, pose: torch.Tensor) -> torch.Tensor:
+        """The level's loss at ``pose`` (inside the bounds); raises _Stop on a NaN or a stall."""
+        loss = self.level.objective(pose)
+        value = float(loss.detach())
+        self.evaluations += 1
+        if not math.isfinite(value):
+            raise _Stop("diverged: non-finite loss")
+        self.losses.append(value)
+        if self.on_step is not None:
+            self.on_step(self.level.name, self.evaluations, value)
+        if value < self.best_loss:
+            self.best_loss, self.best_pose, self.since_best = value, pose.detach().clone(), 0
+        else:
+            self.since_best += 1
+            if self.since_best >= self.patience:
+                raise _Stop("stalled")
+        return loss
+
+
+LEFT_BOUNDS = "diverged: camera left the scene bounds"
+
+
+def _run_adam(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None:
+    """Adam on the twist, folded into the pose after every step (so xi stays small)."""
+    param = torch.zeros(6, requires_grad=True)
+    opt = torch.optim.Adam([param], lr=track.level.lr)
+    for _ in range(track.level.steps):
+        pose = se3_exp(param * scale) @ base
+        if track.outside(pose):
+            raise _Stop(LEFT_BOUNDS)
+        loss = track.evaluate(pose)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            base = _orthonormalise(se3_exp(param * scale) @ base)
+            param.zero_()
+
+
+# L-BFGS: trial points of the line search outside the bounds are answered with a penalty
+# (the search backs off); this many in one level end it as diverged.
+MAX_OUTSIDE_TRIALS = 5
+
+
+def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None:
+    """L-BFGS with a strong-Wolfe line search on the twist around the level's start.
+
+    A deviation from the paper (Adam) for the CPU: on six fox queries it reached the same or
+    lower pose errors in ~55 evaluations as Adam in 140 steps (Adam's steps have a fixed size
+    per coordinate, so it travels slowly and then oscillates around the optimum). Six
+    parameters, so the quasi-Newton model is cheap; xi is relative to the level's start.
+    The loss is divided by the L1 norm of its first gradient, so that the first step (torch
+    takes lr / |g|_1 along -g) is ``lr`` units: 0.01 rad / 1% of the scene distance at lr 1.
+    """
+    param = torch.zeros(6, requires_grad=True)
+    steps = track.level.steps
+    opt = torch.optim.LBFGS(
+        [param],
+        lr=track.level.lr,
+        max_iter=steps,
+        max_eval=steps * 5 // 4,
+        history_size=10,
+        tolerance_grad=1e-9,
+        tolerance_change=1e-9,
+        line_search_fn="strong_wolfe",
+    )
+    norm: list[float] = []  # 1 / |g0|_1, fixed at the first evaluation
+    outside = 0
+
+    def closure() -> torch.Tensor:
+        nonlocal outside
+        opt.zero_grad(set_to_none=True)
+        pose = se3_exp(param * scale) @ base
+        if track.outside(pose):
+            outside += 1
+            if outside >= MAX_OUTSIDE_TRIALS:
+                raise _Stop(LEFT_BOUNDS)
+            penalty = 10.0 * (abs(track.best_loss) + 1.0) * (norm[0] if norm else 1.0)
+            return (param * 0.0).sum() + penalty
+        loss = track.evaluate(pose)
+        loss.backward()
+        if not norm:
+            g1 = float(param.grad.abs().sum())
+            norm.append(1.0 / g1 if math.isfinite(g1) and g1 > 0 else 1.0)
+        param.grad.mul_(norm[0])
+        return loss.detach() * norm[0]
+
+    opt.step(closure)
+
+
 def refine_pose(
     w2c_init: np.ndarray,
     levels: list[Level],
@@ -59,11 +168,16 @@ def refine_pose(
     bounds: tuple[np.ndarray, np.ndarray] | None = None,
     patience: int = 40,
     on_step: Callable[[str, int, float], None] | None = None,
+    optimizer: str = "adam",
 ) -> RefineResult:
-    """Refine ``w2c_init`` level by level; see the module docstring.
+    """Refine ``w2c_init`` level by level with ``optimizer`` ("adam" or "lbfgs").
 
-    ``on_step(level name, step, loss)`` is called after every step (progress display).
+    ``on_step(level name, evaluation, loss)`` is called after every objective evaluation
+    (progress display). See the module docstring for the parametrisation and the statuses.
     """
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+    run = _run_adam if optimizer == "adam" else _run_lbfgs
     base = torch.as_tensor(np.asarray(w2c_init), dtype=torch.float32).clone()
     scale = torch.tensor([scene_distance] * 3 + [1.0] * 3) * STEP_UNIT
     best_pose = base.clone()
@@ -71,51 +185,25 @@ def refine_pose(
     status = "ok"
     records = []
     for level in levels:
-        param = torch.zeros(6, requires_grad=True)
-        opt = torch.optim.Adam([param], lr=level.lr)
-        level_best, since_best = math.inf, 0
-        losses: list[float] = []
+        track = _Tracker(level, bounds, patience, on_step)
         status = "ok"
         t0 = time.perf_counter()
-        steps = 0
-        for _ in range(level.steps):
-            pose = se3_exp(param * scale) @ base
-            loss = level.objective(pose)
-            value = float(loss.detach())
-            steps += 1
-            if not math.isfinite(value):
-                status = "diverged: non-finite loss"
-                break
-            losses.append(value)
-            if on_step is not None:
-                on_step(level.name, steps, value)
-            if math.isnan(initial_loss):
-                initial_loss = value
-            if value < level_best:
-                level_best, since_best = value, 0
-                best_pose = pose.detach().clone()
-            else:
-                since_best += 1
-                if since_best >= patience:
-                    status = "stalled"
-                    break
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            with torch.no_grad():
-                base = _orthonormalise(se3_exp(param * scale) @ base)
-                param.zero_()
-            if bounds is not None and not _inside(base, bounds):
-                status = "diverged: camera left the scene bounds"
-                break
+        try:
+            run(track, base, scale)
+        except _Stop as stop:
+            status = str(stop)
         elapsed = time.perf_counter() - t0
+        if math.isnan(initial_loss) and track.losses:
+            initial_loss = track.losses[0]
+        if track.best_pose is not None:
+            best_pose = _orthonormalise(track.best_pose)
         records.append(
             {
                 "level": level.name,
-                "steps": steps,
-                "ms_per_step": 1000 * elapsed / max(steps, 1),
-                "first_loss": losses[0] if losses else math.nan,
-                "best_loss": level_best,
+                "steps": track.evaluations,
+                "ms_per_step": 1000 * elapsed / max(track.evaluations, 1),
+                "first_loss": track.losses[0] if track.losses else math.nan,
+                "best_loss": track.best_loss,
                 "status": status,
             }
         )

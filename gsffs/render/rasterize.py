@@ -30,7 +30,11 @@ from gsffs.render.rasterize_pixels import rasterize_to_pixels
 from gsffs.render.reference import rasterize_to_pixels_reference
 
 BACKENDS = ("auto", "numba", "reference", "gsplat")
-TILE_SIZE = 16
+# CPU tiles of 8x8 pixels: the kernels evaluate every pixel of a tile for each of its
+# Gaussians, and at CPU working resolutions most Gaussians cover a few pixels. Measured on the
+# fox model (70k Gaussians, 135x240, one thread): fwd+bwd 401 -> 319 ms (EWA) and 686 -> 473
+# ms (GoF) against 16x16 tiles; localization kernels -30%. (gsplat keeps its own 16.)
+TILE_SIZE = 8
 
 
 @dataclass
@@ -181,6 +185,7 @@ def _pixels(
     height: int,
     background: torch.Tensor | None,
     n_threads: int | None,
+    tile_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int | None]:
     """The single switch between rasterize-to-pixels stages -> (render, alpha, median, pairs)."""
     if backend == "numba":
@@ -194,7 +199,7 @@ def _pixels(
             flatten_ids,
             width,
             height,
-            TILE_SIZE,
+            tile_size,
             background,
             n_threads=n_threads,
             stats=stats,
@@ -209,7 +214,7 @@ def _pixels(
         flatten_ids,
         width,
         height,
-        TILE_SIZE,
+        tile_size,
         background,
     )
     return render, alpha, median_ids, None
@@ -231,6 +236,7 @@ def rasterize(
     backend: str = "auto",
     n_threads: int | None = None,
     mode: str = "ewa",
+    tile_size: int = TILE_SIZE,
 ) -> RenderOutput:
     """Render N Gaussians' [N, C] ``channels`` from a world-to-camera ``viewmat`` [4, 4].
 
@@ -243,6 +249,8 @@ def rasterize(
     ``camera`` a PinholeCamera or (fx, fy, cx, cy, width, height) with the real principal
     point. ``filter_3d`` [N]: Mip-Splatting 3D filter size per Gaussian (world units).
     ``antialiased``: gsplat's antialiased mode (opacity compensation of the 0.3 px dilation).
+    ``tile_size``: side of the square pixel tiles of the CPU backends (any size gives the
+    same image; it only changes the speed).
     Differentiable in every tensor input, the pose included; a numpy ``viewmat`` is converted
     to a constant tensor. Bad input raises ``gsffs.errors.InputError`` naming the argument.
     """
@@ -256,6 +264,8 @@ def rasterize(
     _validate(means, quats, scales, opacities, channels, viewmat, background, filter_3d)
     if not (0 < near < far):
         raise InputError(f"near/far: need 0 < near < far, got near={near}, far={far}")
+    if not (isinstance(tile_size, int) and tile_size > 0):
+        raise InputError(f"tile_size: expected a positive int, got {tile_size!r}")
     if backend == "auto":
         backend = "gsplat" if means.is_cuda else "numba"
     if backend == "gsplat" and mode == "gof":
@@ -294,6 +304,7 @@ def rasterize(
             filter_3d,
             backend,
             n_threads,
+            tile_size,
         )
 
     proj = project_gaussians(
@@ -316,7 +327,7 @@ def rasterize(
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()  # densification reads the view-space gradient
     tile_offsets, flatten_ids = bin_gaussians(
-        proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE
+        proj.means2d, proj.radii, proj.depths, width, height, tile_size
     )
     n_ch = channels.shape[1]
     # Camera z as one extra channel gives the expected depth in the same pass.
@@ -348,6 +359,7 @@ def rasterize(
             height,
             bg,
             n_threads,
+            tile_size,
         )
     has = alpha > 0
     depth = torch.where(has, render[..., n_ch] / torch.where(has, alpha, 1.0), 0.0)
@@ -390,6 +402,7 @@ def _rasterize_gof(
     filter_3d,
     backend,
     n_threads,
+    tile_size,
 ) -> RenderOutput:
     """The GoF mode: EWA projection for tile binning, ray-Gaussian kernels for the pixels."""
     fx, fy, cx, cy, width, height = intrinsics
@@ -401,7 +414,7 @@ def _rasterize_gof(
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     tile_offsets, flatten_ids = bin_gaussians(
-        proj.means2d, proj.radii, proj.depths, width, height, TILE_SIZE
+        proj.means2d, proj.radii, proj.depths, width, height, tile_size
     )
     params = gof_ray_params(means, quats, scales, viewmat)
     # Columns 15-16 hold the centre's ray (mu_x / mu_z, mu_y / mu_z): take them from the 2D
@@ -412,7 +425,7 @@ def _rasterize_gof(
     params = torch.cat([params[:, :15], (proj.means2d - c) / f, params[:, 17:]], 1)
     stats: dict = {}
     args = (params, opacities, channels, tile_offsets, flatten_ids, width, height, fx, fy, cx, cy)
-    kwargs = dict(tile_size=TILE_SIZE, background=background, near=near, far=far)
+    kwargs = dict(tile_size=tile_size, background=background, near=near, far=far)
     if backend == "reference":
         maps = rasterize_gof_reference(*args, **kwargs)
     else:
