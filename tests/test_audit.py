@@ -140,6 +140,9 @@ def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
     assert not soft["ok"]
     wrong_kind = tampered("kind", {}, {**meta, "kind": "gsffs.scene"})
     assert not wrong_kind["ok"]
+    assert "source_model" not in meta  # no file path of the full model leaks
+    leaky = tampered("leaky", {}, {**meta, "source_model": str(model.path)})
+    assert not leaky["ok"] and any("metadata" in msg for msg in leaky["problems"])
 
 
 # ---- the protocol ----------------------------------------------------------------------------

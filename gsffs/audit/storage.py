@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from gsffs.errors import InputError
-from gsffs.localize.private_scene import GEOMETRY_KEYS, KIND, allowed_tensor
+from gsffs.localize.private_scene import GEOMETRY_KEYS, KIND, META_KEYS, allowed_tensor
 from gsffs.model.encoders import FeatureEncoders
 from gsffs.model.gaussians import load_checkpoint
 
@@ -34,6 +34,9 @@ def audit_private_file(path: str | Path) -> dict:
     problems: list[str] = []
     if meta.get("kind") != KIND:
         problems.append(f"kind is {meta.get('kind')!r}, not {KIND!r}")
+    extra_meta = sorted(set(meta) - set(META_KEYS))
+    if extra_meta:
+        problems.append(f"metadata a private scene must not hold: {extra_meta}")
     levels = [str(lv) for lv in meta.get("levels", [])]
     if not levels:
         problems.append("the metadata names no levels")

@@ -24,6 +24,8 @@ from gsffs.model.scene_file import SceneModel
 from gsffs.render import RenderOutput, apply_3d_filter, rasterize
 
 KIND = "gsffs.private_scene"
+# The only metadata a private scene file carries (gsffs.audit.storage checks it).
+META_KEYS = ("kind", "levels", "num_classes", "encoders", "num_gaussians")
 GEOMETRY_KEYS = ("geometry.means", "geometry.scales", "geometry.quats", "geometry.opacities")
 
 
@@ -72,8 +74,7 @@ def private_tensors(model: SceneModel) -> tuple[dict[str, torch.Tensor], dict]:
         "num_classes": field.cfg.num_classes,
         "encoders": field.encoders.config,
         "num_gaussians": len(g),
-        "source_model": str(model.path),
-    }
+    }  # no source path: a shared scene file should not tell where or by whom it was built
     return tensors, meta
 
 
