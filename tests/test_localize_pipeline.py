@@ -5,12 +5,15 @@ private view of the full model."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from synthetic import SHORT_GEOMETRY, make_scene, perturb_pose
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
+from gsffs.errors import InputError
 from gsffs.geometry import rotation_error_deg, translation_error
 from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
 from gsffs.localize.private_scene import PrivateScene, export_private
@@ -98,3 +101,12 @@ def test_private_file_and_in_memory_private_view_agree(trained):
     a, _ = Localizer(private, scene, "privacy", cfg, n_threads=1).localize(i, [init])
     b, _ = Localizer(model, scene, "privacy", cfg, n_threads=1).localize(i, [init])
     assert np.allclose(a.w2c, b.w2c, atol=1e-5)
+
+
+def test_bad_modes_and_settings_are_refused(trained):
+    scene, model, private = trained
+    cfg = LOCALIZE_PROFILES["cpu"]
+    with pytest.raises(InputError, match="geometry and labels only"):
+        Localizer(private, scene, "feature", cfg)
+    with pytest.raises(InputError, match="optimizer must be one of"):
+        Localizer(model, scene, "feature", dataclasses.replace(cfg, optimizer="sgd"))

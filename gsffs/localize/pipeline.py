@@ -20,7 +20,14 @@ from gsffs.data import Scene
 from gsffs.errors import InputError
 from gsffs.localize.objectives import feature_objective, label_objective, photometric_objective
 from gsffs.localize.private_scene import PrivateScene
-from gsffs.localize.refine import Level, RefineResult, pick_best, refine_pose, scene_bounds
+from gsffs.localize.refine import (
+    OPTIMIZERS,
+    Level,
+    RefineResult,
+    pick_best,
+    refine_pose,
+    scene_bounds,
+)
 from gsffs.localize.retrieval import gem_pool, thumbnail_descriptor, top_k
 from gsffs.model.scene_file import SceneModel
 
@@ -68,6 +75,8 @@ class Localizer:
     ) -> None:
         if mode not in MODES:
             raise InputError(f"mode must be one of {MODES}, got {mode!r}")
+        if cfg.optimizer not in OPTIMIZERS:
+            raise InputError(f"optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
         if isinstance(model, PrivateScene) and mode != "privacy":
             raise InputError(
                 f"a private scene holds geometry and labels only: --mode {mode} needs the "
