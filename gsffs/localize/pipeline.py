@@ -55,7 +55,7 @@ LOCALIZE_PROFILES = {
     "7scenes": LocalizeConfig(),
     "cambridge": LocalizeConfig(150, 300, 0.5, 0.2),
     "indoor6": LocalizeConfig(150, 300, 0.3, 0.2),
-    # L-BFGS: ~3x fewer renders than Adam for the same errors on fox (gsffs.localize.refine).
+    # L-BFGS: 2.6x fewer renders than Adam for about the same errors on fox (see refine).
     "cpu": LocalizeConfig(
         20, 30, 1.0, 1.0, photometric_steps=40, photometric_lr=1.0, optimizer="lbfgs"
     ),

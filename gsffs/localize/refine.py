@@ -4,7 +4,7 @@ The pose is a world-to-camera T updated by left multiplication, T <- exp(xi) T w
 xi = (rho, theta) (METHOD_NOTES 4, MonoGS / pixloc). Levels run in order (coarse, then fine),
 each with its own objective, step count and learning rate. Two optimisers: Adam as in the
 paper (xi folded into T and reset to zero after every step), and L-BFGS with a line search
-(xi relative to the level's start), the cpu profile's choice: it needs ~3x fewer renders.
+(xi relative to the level's start), the cpu profile's choice: it needs ~2.6x fewer renders.
 
 Step size. The paper's learning rates (coarse/fine 0.2/0.1 on 7-Scenes, 0.5/0.2 on
 Cambridge) cannot be plain Adam rates on radians (0.2 rad = 11 degrees per step). We optimise
@@ -118,10 +118,12 @@ MAX_OUTSIDE_TRIALS = 5
 def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None:
     """L-BFGS with a strong-Wolfe line search on the twist around the level's start.
 
-    A deviation from the paper (Adam) for the CPU: on six fox queries it reached the same or
-    lower pose errors in ~55 evaluations as Adam in 140 steps (Adam's steps have a fixed size
-    per coordinate, so it travels slowly and then oscillates around the optimum). Six
-    parameters, so the quasi-Newton model is cheap; xi is relative to the level's start.
+    A deviation from the paper (Adam) for the CPU: on six fox queries it reached the same
+    median translation error and a rotation error within 10 % of Adam's 140 steps in 54
+    evaluations, 2.8x faster (benchmarks/results/refinement_feature.md). Adam's steps have a
+    fixed size per coordinate, so from a retrieval start it travels slowly and then
+    oscillates. Six parameters, so the quasi-Newton model is cheap; xi is relative to the
+    level's start.
     The loss is divided by the L1 norm of its first gradient, so that the first step (torch
     takes lr / |g|_1 along -g) is ``lr`` units: 0.01 rad / 1% of the scene distance at lr 1.
     """
