@@ -350,14 +350,7 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
         choices=["cpu", "7scenes", "cambridge", "indoor6"],
         help="refinement steps and learning rates (default: cpu)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a refinement setting, e.g. --set fine_steps=200",
-    )
+    _add_set_option(p, "override a refinement setting, e.g. --set fine_steps=200")
     init = p.add_mutually_exclusive_group()
     init.add_argument(
         "--pairs", default=None, help="hloc pairs file (query db) for the initial pose"

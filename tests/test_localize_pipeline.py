@@ -84,7 +84,8 @@ def test_feature_refinement_reduces_the_pose_error_3x(trained):
 def test_privacy_refinement_reduces_the_pose_error(trained):
     """From the private file: rotation 3x closer, translation 2x (measured with the cpu
     profile's L-BFGS: 5.0 -> 1.5 deg, 0.241 -> 0.107; more steps do not help, the optimiser
-    has converged: 8 labels at 96x72 after 500 joint iterations bound the precision)."""
+    has converged; the 8 labels at 96x72 limit it, and the ratios move with the joint-phase
+    length: 750 iterations gave 2.6x / 3.2x, 1000 gave 3.1x / 3.2x)."""
     scene, _, private = trained
     localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
     (r0, t0), (r1, t1) = _errors(localizer, scene)

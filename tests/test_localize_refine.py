@@ -89,7 +89,6 @@ def test_leaving_the_scene_stops_the_level(trained, optimizer):
     assert np.all(centre >= tiny[0]) and np.all(centre <= tiny[1])
 
 
-def test_unknown_optimizer_is_refused(trained):
-    scene, _ = trained
+def test_unknown_optimizer_is_refused():
     with pytest.raises(ValueError, match="optimizer must be one of"):
-        refine_pose(scene.w2c[0], [], 1.0, optimizer="sgd")
+        refine_pose(np.eye(4), [], 1.0, optimizer="sgd")

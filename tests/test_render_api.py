@@ -170,13 +170,15 @@ def test_tile_size_changes_only_the_speed(mode):
     (up to float32 rounding: a tile's vectorised loop and its scalar remainder round
     differently, which can flip a threshold test at a rare pixel)."""
     means, quats, scales, opac, ch = _mixed_scene(seed=4)
-    outs = []
+    outs, entries = [], []
     for tile in (16, 8, 5):
         m = means.clone().requires_grad_(True)
         out = rasterize(m, quats, scales, opac, ch, _pose(3, torch.float32), CAM, mode=mode,
                         tile_size=tile)  # fmt: skip
         (out.render.sum() + out.alpha.sum()).backward()
         outs.append((out.render.detach(), out.alpha.detach(), out.depth.detach(), m.grad))
+        entries.append(out.n_intersections)
+    assert entries[0] < entries[1] < entries[2]  # the tile size was used: smaller, more entries
     for other in outs[1:]:
         for a, b in zip(outs[0], other, strict=True):
             off = (a - b).abs() > 1e-3 * a.abs().max()

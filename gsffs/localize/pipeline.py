@@ -189,10 +189,13 @@ class Localizer:
         """Refine each start for query image i; the best result and its timing record."""
         image = self.scene.load_image(i)
         t0 = time.perf_counter()
+        # Only the photometric objective depends on the start (its SH colours); the others
+        # encode the query once for every start.
+        shared = None if self.mode == "photometric" else self.levels(i, image, starts[0])
         results = [
             refine_pose(
                 w2c,
-                self.levels(i, image, w2c),
+                shared or self.levels(i, image, w2c),
                 self.distance,
                 self.bounds,
                 self.cfg.patience,

@@ -65,7 +65,7 @@ class _Tracker:
     def __init__(self, level: Level, bounds, patience: int, on_step) -> None:
         self.level, self.bounds, self.patience, self.on_step = level, bounds, patience, on_step
         self.best_loss, self.best_pose = math.inf, None
-        self.losses: list[float] = []
+        self.first_loss = math.nan
         self.evaluations, self.since_best = 0, 0
 
     def outside(self, pose: torch.Tensor) -> bool:
@@ -78,7 +78,8 @@ class _Tracker:
         self.evaluations += 1
         if not math.isfinite(value):
             raise _Stop("diverged: non-finite loss")
-        self.losses.append(value)
+        if self.evaluations == 1:
+            self.first_loss = value
         if self.on_step is not None:
             self.on_step(self.level.name, self.evaluations, value)
         if value < self.best_loss:
@@ -195,8 +196,8 @@ def refine_pose(
         except _Stop as stop:
             status = str(stop)
         elapsed = time.perf_counter() - t0
-        if math.isnan(initial_loss) and track.losses:
-            initial_loss = track.losses[0]
+        if math.isnan(initial_loss):
+            initial_loss = track.first_loss
         if track.best_pose is not None:
             best_pose = _orthonormalise(track.best_pose)
         records.append(
@@ -204,7 +205,7 @@ def refine_pose(
                 "level": level.name,
                 "steps": track.evaluations,
                 "ms_per_step": 1000 * elapsed / max(track.evaluations, 1),
-                "first_loss": track.losses[0] if track.losses else math.nan,
+                "first_loss": track.first_loss,
                 "best_loss": track.best_loss,
                 "status": status,
             }
