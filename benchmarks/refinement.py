@@ -1,4 +1,5 @@
-"""Refinement schedules compared: the paper's Adam against the cpu profile's L-BFGS.
+"""Refinement schedules compared: the paper's Adam against the cpu profile's L-BFGS (and, in
+privacy mode, the label CE with and without its uniform mixture).
 
 On a trained run and the first N query views of its scene, localizes each query from the
 same retrieval start with every schedule below (the ``gsffs localize`` pipeline: Localizer,
@@ -30,6 +31,8 @@ SCHEDULES = {
     ),
     "L-BFGS 20 + 30 iterations (the cpu profile)": {},
 }
+# privacy mode only: the label CE without the uniform mixture (LocalizeConfig.label_smoothing)
+PRIVACY_SCHEDULES = {"L-BFGS 20 + 30, plain CE (label_smoothing 0)": dict(label_smoothing=0.0)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -47,7 +50,8 @@ def run(args: argparse.Namespace) -> dict:
     queries = scene.split("query")[: args.queries]
     rows = {}
     starts = None
-    for name, overrides in SCHEDULES.items():
+    schedules = SCHEDULES | (PRIVACY_SCHEDULES if args.mode == "privacy" else {})
+    for name, overrides in schedules.items():
         cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], **overrides)
         loc = Localizer(model, scene, args.mode, cfg, n_threads=args.threads)
         starts = starts or initial_poses(loc, queries)  # one retrieval for all schedules

@@ -98,10 +98,19 @@ def label_objective(
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
+    smoothing: float = 0.0,
 ) -> Objective:
     """GSFFs-PR Privacy: CE(S2D, S3D(P)) with S3D the alpha-blended one-hot labels [N, K] and
-    S2D the query's label map [h, w] (argmax of the segmentation head: all a client sends)."""
+    S2D the query's label map [h, w] (argmax of the segmentation head: all a client sends).
+
+    ``smoothing`` = eps mixes the rendered label distribution with the uniform one before the
+    log: -log((1 - eps) S3D[k] + eps / K). Plain CE (eps = 0) weighs a pixel by 1 / S3D[k], so
+    the pixels whose 2D label the render barely shows (head errors, label boundaries that
+    fall elsewhere) dominate the gradient; the mixture bounds that weight by K / eps, and a
+    pixel the render does not support at all adds a constant.
+    """
     target = labels2d.long()[..., None]
+    k = one_hot.shape[1]
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
         out = rasterize(*geometry, one_hot, w2c, camera, n_threads=n_threads)
@@ -109,7 +118,10 @@ def label_objective(
         if not valid.any():
             return out.render.sum() * float("nan")
         s3d = out.render / out.render.sum(-1, keepdim=True).clamp(min=1e-6)
-        nll = -torch.log(s3d.gather(-1, target)[..., 0].clamp(min=1e-6))
+        p = s3d.gather(-1, target)[..., 0]
+        if smoothing > 0:
+            p = (1 - smoothing) * p + smoothing / k
+        nll = -torch.log(p.clamp(min=1e-6))
         return nll[valid].mean()
 
     return objective

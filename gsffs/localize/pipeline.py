@@ -48,6 +48,10 @@ class LocalizeConfig:
     patience: int = 40
     top_k: int = 1  # retrieved starts; the lowest final loss wins
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
+    # Privacy: the rendered labels are mixed with the uniform distribution by this much before
+    # the CE (objectives.label_objective; 0 = the paper's plain CE). 0.5 on fox, 8 query views
+    # from retrieval: median 0.59 % -> 0.49 % of the scene distance, 0.38 -> 0.27 deg.
+    label_smoothing: float = 0.5
     retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
 
 
@@ -181,6 +185,7 @@ class Localizer:
                     level_cam,
                     cfg.min_alpha,
                     n_threads=self.n_threads,
+                    smoothing=cfg.label_smoothing,
                 )
             out.append(Level(lv, obj, *steps[lv]))
         return out

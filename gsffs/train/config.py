@@ -125,8 +125,15 @@ def profile(name: str) -> TrainConfig:
         # and the phase must fit 40 minutes. The triplanes are 128 / 512 instead of 256 / 1024:
         # at 1/8 resolution a 1024^2 plane is finer than any Gaussian's footprint, and Adam and
         # the TV term over 53M plane cells alone cost ~0.8 s per step here (13M cells: ~0.2 s).
+        # The encoders' learning rate is 3e-3, not the paper's 1e-4: the paper fine-tunes on
+        # top of DINOv2 over 35k joint iterations; here the offline conv backbone (and, with
+        # either backbone, the projection, ConvNeXt and segmentation heads) learn from scratch
+        # in 1k. On fox after 250 joint iterations the coarse / fine label agreement on the
+        # query views was 13 % / 18 % at 1e-4, 42 % / 42 % at 1e-3 and 47 % / 42 % at 3e-3
+        # (cosine .64 / .68 -> .79 / .79), with a lower, steady loss at 3e-3.
         cfg = scaled_profile(3_000, 4_000)
         cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
+        cfg.features.lr_encoders = 3e-3
         return cfg
     from gsffs.errors import InputError
 
