@@ -86,9 +86,10 @@ def test_feature_refinement_reduces_the_pose_error_3x(trained):
 
 def test_privacy_refinement_reduces_the_pose_error(trained):
     """From the private file: rotation and translation at least 2x closer. Measured with the
-    cpu profile (L-BFGS, label smoothing 0.5, encoders at 3e-3): 5.0 -> 1.72 deg, 0.241 ->
-    0.081 (2.9x / 3.0x). The issue's 3x is not met robustly here: with the 8 labels of this
-    96x72 scene after 500 joint iterations the ratio moved between 2.4x and 3.3x across
+    cpu profile (L-BFGS, label smoothing 0.5, encoders at 3e-3): 5.0 -> 2.27 deg, 0.241 ->
+    0.108 (2.2x / 2.2x). The issue's 3x is not met here: with the 8 labels of this 96x72 scene
+    after 500 joint iterations some trials end in a minimum of the label loss as low as the
+    true pose's, and the median of these six trials moved between 1.8x and 3.4x across
     trainings that differed only in the encoders' learning rate (1e-4 / 1e-3 / 3e-3)."""
     scene, _, private = trained
     localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)

@@ -89,6 +89,24 @@ def test_leaving_the_scene_stops_the_level(trained, optimizer):
     assert np.all(centre >= tiny[0]) and np.all(centre <= tiny[1])
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_a_start_outside_the_bounds_is_still_refined(trained, optimizer):
+    """The bounds stop a run that wanders off, not one that starts outside them."""
+    scene, model = trained
+    dist = scene.scale_facts()["median_camera_distance"]
+    i = scene.split("query")[0]
+    gt = scene.w2c[i]
+    init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=0)
+    centre = -init[:3, :3].T @ init[:3, 3]
+    beside = (centre + 0.1 * dist, centre + 0.2 * dist)  # a box that misses the start
+    image = torch.from_numpy(scene.load_image(i))
+    obj = photometric_objective(model, image, scene.cameras[i], torch.as_tensor(centre).float())
+    steps, lr = {"adam": (150, 0.5), "lbfgs": (40, 1.0)}[optimizer]
+    res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, beside, optimizer=optimizer)
+    assert res.levels[0]["steps"] > 5, res.levels
+    assert translation_error(res.w2c, gt) < translation_error(init, gt) / 3, res.status
+
+
 def test_unknown_optimizer_is_refused():
     with pytest.raises(ValueError, match="optimizer must be one of"):
         refine_pose(np.eye(4), [], 1.0, optimizer="sgd")

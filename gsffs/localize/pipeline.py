@@ -49,8 +49,10 @@ class LocalizeConfig:
     top_k: int = 1  # retrieved starts; the lowest final loss wins
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
-    # the CE (objectives.label_objective; 0 = the paper's plain CE). 0.5 on fox, 8 query views
-    # from retrieval: median 0.59 % -> 0.49 % of the scene distance, 0.38 -> 0.27 deg.
+    # the CE (objectives.label_objective; 0 = the paper's plain CE). Measured on fox (the
+    # 1000-iteration run of session 3, first 8 queries from retrieval) with the equivalent
+    # additive form -log(S3D[k] + 0.03) (= a mixture of 0.505 at K = 34): median translation
+    # 0.59 % -> 0.49 % of the scene distance, rotation 0.38 -> 0.27 deg, mean 0.81 % -> 0.47 %.
     label_smoothing: float = 0.5
     retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
 

@@ -182,6 +182,10 @@ def refine_pose(
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     run = _run_adam if optimizer == "adam" else _run_lbfgs
     base = torch.as_tensor(np.asarray(w2c_init), dtype=torch.float32).clone()
+    if bounds is not None and not _inside(base, bounds):
+        # The bounds catch a run that wanders off; a start given outside them (an external
+        # initial pose, a perturbed one) must still be refined, not stopped where it stands.
+        bounds = _grown_to(bounds, base, START_MARGIN * scene_distance)
     scale = torch.tensor([scene_distance] * 3 + [1.0] * 3) * STEP_UNIT
     best_pose = base.clone()
     initial_loss = math.nan
@@ -228,6 +232,18 @@ def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:
     centre = -rot.T @ t
     lo, hi = bounds
     return bool(np.all(centre >= lo) and np.all(centre <= hi))
+
+
+# A start outside the bounds grows them to a box this many scene distances around it.
+START_MARGIN = 0.25
+
+
+def _grown_to(
+    bounds: tuple[np.ndarray, np.ndarray], w2c: torch.Tensor, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    rot, t = w2c[:3, :3].double().numpy(), w2c[:3, 3].double().numpy()
+    centre = -rot.T @ t
+    return np.minimum(bounds[0], centre - margin), np.maximum(bounds[1], centre + margin)
 
 
 def scene_bounds(centres: np.ndarray, margin: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
