@@ -130,7 +130,9 @@ def profile(name: str) -> TrainConfig:
         # either backbone, the projection, ConvNeXt and segmentation heads) learn from scratch
         # in 1k. On fox after 250 joint iterations the coarse / fine label agreement on the
         # query views was 13 % / 18 % at 1e-4, 42 % / 42 % at 1e-3 and 47 % / 42 % at 3e-3
-        # (cosine .64 / .68 -> .79 / .79), with a lower, steady loss at 3e-3.
+        # (cosine .64 / .68 -> .79 / .79), with a lower, steady loss at 3e-3
+        # (benchmarks/results/features_lr_sweep.json); after the full 1000: 70.9 % / 57.0 %
+        # (features.md; 31.8 % / 40.7 % at 1e-4).
         cfg = scaled_profile(3_000, 4_000)
         cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
         cfg.features.lr_encoders = 3e-3
