@@ -49,10 +49,9 @@ class LocalizeConfig:
     top_k: int = 1  # retrieved starts; the lowest final loss wins
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
-    # the CE (objectives.label_objective; 0 = the paper's plain CE). Measured on fox (the
-    # 1000-iteration run of session 3, first 8 queries from retrieval) with the equivalent
-    # additive form -log(S3D[k] + 0.03) (= a mixture of 0.505 at K = 34): median translation
-    # 0.59 % -> 0.49 % of the scene distance, rotation 0.38 -> 0.27 deg, mean 0.81 % -> 0.47 %.
+    # the CE (objectives.label_objective; 0 = the paper's plain CE). On fox, first 6 queries
+    # from retrieval, L-BFGS: median 0.79 % -> 0.45 % of the scene distance, 0.400 -> 0.168
+    # deg (benchmarks/results/refinement_privacy.md).
     label_smoothing: float = 0.5
     retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
 
