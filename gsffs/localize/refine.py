@@ -15,8 +15,8 @@ rotation ones otherwise) and the paper's values mean ~0.1 degree steps.
 
 Robustness: a NaN loss or a camera leaving the scene's bounds ends the level ("diverged"),
 and so does a loss that has not improved on its best for ``patience`` evaluations
-("stalled");
-the best pose seen is kept and returned with a per-query status.
+("stalled"); the best pose seen is kept and returned with a per-query status. A start that
+lies outside the bounds grows them around itself (it is refined, not stopped where it is).
 """
 
 from __future__ import annotations
