@@ -9,7 +9,7 @@ from synthetic import SHORT_GEOMETRY, make_scene, perturb_pose
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.geometry import rotation_error_deg, translation_error
+from gsffs.geometry import camera_center, rotation_error_deg, translation_error
 from gsffs.localize.objectives import photometric_objective
 from gsffs.localize.refine import Level, refine_pose, scene_bounds
 from gsffs.model.scene_file import load_scene_model
@@ -97,7 +97,7 @@ def test_a_start_outside_the_bounds_is_still_refined(trained, optimizer):
     i = scene.split("query")[0]
     gt = scene.w2c[i]
     init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=0)
-    centre = -init[:3, :3].T @ init[:3, 3]
+    centre = camera_center(init)
     beside = (centre + 0.1 * dist, centre + 0.2 * dist)  # a box that misses the start
     image = torch.from_numpy(scene.load_image(i))
     obj = photometric_objective(model, image, scene.cameras[i], torch.as_tensor(centre).float())

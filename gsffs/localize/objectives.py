@@ -118,9 +118,7 @@ def label_objective(
         if not valid.any():
             return out.render.sum() * float("nan")
         s3d = out.render / out.render.sum(-1, keepdim=True).clamp(min=1e-6)
-        p = s3d.gather(-1, target)[..., 0]
-        if smoothing > 0:
-            p = (1 - smoothing) * p + smoothing / k
+        p = (1 - smoothing) * s3d.gather(-1, target)[..., 0] + smoothing / k
         nll = -torch.log(p.clamp(min=1e-6))
         return nll[valid].mean()
 

@@ -201,7 +201,7 @@ class Localizer:
         results = [
             refine_pose(
                 w2c,
-                shared or self.levels(i, image, w2c),
+                self.levels(i, image, w2c) if shared is None else shared,
                 self.distance,
                 self.bounds,
                 self.cfg.patience,

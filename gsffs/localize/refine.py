@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from gsffs.geometry.conventions import camera_center
 from gsffs.geometry.se3 import se3_exp
 
 STEP_UNIT = 0.01
@@ -228,8 +229,7 @@ def _orthonormalise(pose: torch.Tensor) -> torch.Tensor:
 
 
 def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:
-    rot, t = w2c[:3, :3].double().numpy(), w2c[:3, 3].double().numpy()
-    centre = -rot.T @ t
+    centre = camera_center(w2c.detach().double().numpy())
     lo, hi = bounds
     return bool(np.all(centre >= lo) and np.all(centre <= hi))
 
@@ -241,8 +241,7 @@ START_MARGIN = 0.25
 def _grown_to(
     bounds: tuple[np.ndarray, np.ndarray], w2c: torch.Tensor, margin: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    rot, t = w2c[:3, :3].double().numpy(), w2c[:3, 3].double().numpy()
-    centre = -rot.T @ t
+    centre = camera_center(w2c.detach().double().numpy())
     return np.minimum(bounds[0], centre - margin), np.maximum(bounds[1], centre + margin)
 
 
