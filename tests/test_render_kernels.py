@@ -206,11 +206,19 @@ def _grads(fn, scene, bg, v_render, v_alpha):
 
 
 @pytest.mark.parametrize("width,height,n_ch", [(37, 29, 3), (33, 20, 50), (48, 32, 1)])
-def test_backward_matches_reference(width, height, n_ch):
+@pytest.mark.parametrize("density", [1.0, 0.05])
+def test_backward_matches_reference(width, height, n_ch, density):
+    """Dense upstream gradients, and sparse ones (a loss on sampled pixels: the kernel skips
+    the pixels whose upstream gradient is zero; colour-only and alpha-only pixels among them)."""
     scene = make_scene(250, width, height, n_ch, seed=3 + n_ch)
     gen = torch.Generator().manual_seed(1)
     v_render = torch.randn(height, width, n_ch, generator=gen)
     v_alpha = torch.randn(height, width, generator=gen)
+    if density < 1:
+        keep = torch.rand(height, width, 2, generator=gen) < density
+        v_render = v_render * keep[..., :1]
+        v_alpha = v_alpha * keep[..., 1]
+        assert 0 < int(keep.sum()) < keep.numel() // 4
     bg = torch.rand(n_ch, generator=gen)
     ref = _grads(rasterize_to_pixels_reference, scene, bg, v_render, v_alpha)
     out = _grads(rasterize_to_pixels, scene, bg, v_render, v_alpha)

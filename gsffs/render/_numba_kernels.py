@@ -294,11 +294,26 @@ def backward_kernel(
         p_tb = np.empty(n_pix, dtype)
         p_w = np.empty(n_pix, dtype)
         p_g = np.empty(n_pix, dtype)
+        # Only pixels with a non-zero upstream gradient are kept (compacted to the front): the
+        # others add exactly zero to every entry. Losses on sampled pixels (the joint phase's
+        # cross-view render) thus pay for their pixels, not for the image.
         max_last = 0
-        for p in range(n_pix):
-            ly = p // tw
+        n_act = 0
+        for q in range(n_pix):
+            ly = q // tw
             y = y0 + ly
-            x = x0 + p - ly * tw
+            x = x0 + q - ly * tw
+            bgdot = zero
+            nonzero = v_alpha[y, x] != zero
+            for k in range(n_ch):
+                d = v_render[y, x, k]
+                dout[n_act, k] = d
+                bgdot += d * background[k]
+                nonzero |= d != zero
+            if not nonzero:
+                continue
+            p = n_act
+            n_act += 1
             px[p] = x
             py[p] = y
             px[p] = px[p] + half
@@ -307,12 +322,8 @@ def backward_kernel(
             trans[p] = tf
             last[p] = last_ids[y, x]
             max_last = max(max_last, last_ids[y, x])
-            bgdot = zero
-            for k in range(n_ch):
-                d = v_render[y, x, k]
-                dout[p, k] = d
-                bgdot += d * background[k]
             extra[p] = (v_alpha[y, x] - bgdot) * tf
+        n_pix = n_act
 
         for jl in range(max_last - 1, -1, -1):
             j = start + jl

@@ -11,8 +11,8 @@ Work counting: pass ``stats={}`` and it receives
 * ``"pairs"``: (pixel, Gaussian) pairs evaluated by the forward pass, each pixel counting
   every entry of its tile's list it tests, up to and including the entry that terminates
   it (or the whole list); the figure for a pairs-per-second throughput;
-* ``"pairs_backward"``: pairs walked by the backward pass (per pixel, the entries up to its
-  last blended Gaussian), filled in when backward runs.
+* ``"pairs_backward"``: pairs walked by the backward pass (per pixel with a non-zero upstream
+  gradient, the entries up to its last blended Gaussian), filled in when backward runs.
 
 The module function :func:`count_pairs` gives the same forward figure without gradients.
 """
@@ -222,7 +222,8 @@ class _RasterizeToPixels(torch.autograd.Function):
                 offsets, order = K.group_entries_by_id(ids, n)
                 K.reduce_entries(entry_grads, offsets, order, grads)
         if ctx.stats is not None:
-            ctx.stats["pairs_backward"] = int(last_t.sum())
+            active = (v_render != 0).any(-1) | (v_alpha != 0)  # as the kernel skips the rest
+            ctx.stats["pairs_backward"] = int(last_t[active].sum())
         g = torch.from_numpy(grads)
         v_bg = None
         if ctx.has_background and ctx.needs_input_grad[4]:

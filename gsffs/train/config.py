@@ -108,6 +108,7 @@ def scaled_profile(geometry_iterations: int, total_iterations: int) -> TrainConf
     cfg.geometry.regularize_from = int(geometry_iterations * 2 / 3)
     cfg.total_iterations = total_iterations
     cfg.geometry.densify.max_gaussians = 150_000
+    cfg.features.lr_encoders = 3e-3  # see profile("cpu")
     return cfg
 
 
@@ -135,7 +136,6 @@ def profile(name: str) -> TrainConfig:
         # (features.md; 31.8 % / 40.7 % at 1e-4).
         cfg = scaled_profile(3_000, 4_000)
         cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
-        cfg.features.lr_encoders = 3e-3
         return cfg
     from gsffs.errors import InputError
 

@@ -35,6 +35,13 @@ from gsffs.render import rasterize
 from gsffs.train.losses import info_nce, prototype_assignments, prototypical_loss, segmentation_ce
 from gsffs.train.multiview import cycle_correspondences, random_nearby_pose, swap_pairs
 
+# The joint step's renders use 16-px tiles, not the rasterizer's default 8: they carry 19+K and
+# 16+K channels with backward through them, where the per-tile set-up that small tiles save
+# matters less than the work per Gaussian and tile they repeat. A/B in one process on fox (2
+# threads, 10 alternating steps): 8 px median 2.78 s, 16 px 2.37 s per joint step
+# (benchmarks/results/features_timing.json). The image is the same for any tile size.
+JOINT_TILE_SIZE = 16
+
 
 @dataclass
 class LevelMaps:
@@ -120,6 +127,7 @@ class JointStep:
             filter_3d=filter_3d,
             n_threads=n_threads,
             mode=mode,
+            tile_size=JOINT_TILE_SIZE,
         )
         coarse = None
         if "coarse" in per_g:
@@ -130,6 +138,7 @@ class JointStep:
                 camera.at_stride(self.stride),
                 filter_3d=filter_3d,
                 n_threads=n_threads,
+                tile_size=JOINT_TILE_SIZE,
             )
         return Rendered(full, coarse)
 
