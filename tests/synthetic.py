@@ -39,14 +39,17 @@ def make_scene(
     width: int = 64,
     height: int = 48,
     seed: int = 0,
+    focal: float = 60.0,
 ) -> Path:
+    """``n_gaussians`` coloured Gaussians in a 2 x 1.4 x 0.6 box seen by ``n_views`` cameras on
+    an arc 3 units away, fx = fy = ``focal`` px; every fourth view from the second is a query."""
     rng = np.random.default_rng(seed)
     means = rng.uniform(-1, 1, (n_gaussians, 3)) * np.array([1.0, 0.7, 0.3])
     scales = np.exp(rng.uniform(np.log(0.04), np.log(0.12), (n_gaussians, 3)))
     quats = rng.normal(size=(n_gaussians, 4))
     colors = rng.uniform(0.05, 0.95, (n_gaussians, 3))
     opac = rng.uniform(0.6, 0.95, n_gaussians)
-    fx = fy = 60.0
+    fx = fy = focal
     cx, cy = width / 2 + 1.3, height / 2 - 0.7
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "sparse" / "0").mkdir(parents=True, exist_ok=True)

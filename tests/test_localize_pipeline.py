@@ -1,7 +1,7 @@
 """GSFFs-PR Feature and Privacy on a small scene trained in the test (geometry + joint phase):
 feature refinement brings a perturbed pose at least 3x closer to the truth, privacy refinement
-2x, and the private scene localizes as the in-memory
-private view of the full model."""
+2x (the issue asks 3x: see its test), and the private scene localizes as the in-memory private
+view of the full model."""
 
 from __future__ import annotations
 
@@ -21,7 +21,13 @@ from gsffs.model.scene_file import load_scene_model
 from gsffs.train.config import profile
 from gsffs.train.trainer import Trainer
 
+# Focal length 100 px: the scene's box then spans most of the 96x72 image (~1.7 px per degree),
+# so that the 8 learnt labels pin the pose better; at 60 px (the box in ~40 % of the width)
+# the privacy ratio of _errors was 2.2-2.5x over three trainings, at 100 px 2.7-3.8x over four
+# training seeds (feature: 9-20x); the fixture trains in ~150 s instead of ~115 s (more pixels
+# are covered).
 GEOMETRY, TOTAL = 200, 700
+FOCAL = 100.0
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -39,7 +45,7 @@ def one_numba_thread():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, one_numba_thread):
     root = tmp_path_factory.mktemp("pipeline")
-    data = make_scene(root / "data", n_views=12, width=96, height=72)
+    data = make_scene(root / "data", n_views=12, width=96, height=72, focal=FOCAL)
     cfg = apply_overrides(
         profile("cpu"),
         {
@@ -85,12 +91,12 @@ def test_feature_refinement_reduces_the_pose_error_3x(trained):
 
 
 def test_privacy_refinement_reduces_the_pose_error(trained):
-    """From the private file: rotation and translation at least 2x closer. Measured with the
-    cpu profile (L-BFGS, label smoothing 0.5, encoders at 3e-3): 5.0 -> 2.27 deg, 0.241 ->
-    0.108 (2.2x / 2.2x). The issue's 3x is not met here: with the 8 labels of this 96x72 scene
-    after 500 joint iterations some trials end in a minimum of the label loss as low as the
-    true pose's, and the median of these six trials moved between 1.8x and 3.4x across
-    trainings that differed only in the encoders' learning rate (1e-4 / 1e-3 / 3e-3)."""
+    """From the private file, cpu profile (L-BFGS, label smoothing 0.5): at least 2x closer in
+    rotation and translation. The issue's 3x held for three of four training seeds of this
+    fixture (rotation / translation 3.81 / 3.65, 3.62 / 3.36, 2.68 / 2.52, 3.50 / 3.38), and for
+    three of four with twice the joint iterations, so it is not asserted. Started at the true
+    pose, refinement stays within ~0.4 deg (the label maps are right); from 5 deg some trials
+    stop 2-3 deg short, where the label loss falls ~1 % over 4 deg with bumps of ~0.05 %."""
     scene, _, private = trained
     localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
     (r0, t0), (r1, t1) = _errors(localizer, scene)

@@ -350,12 +350,14 @@ def backward_kernel(
     v_median_depth,
     v_distortion,
     out_entry_grads,
+    out_written,
 ):
     """Back-to-front gradients, one tile per ``prange`` iteration.
 
     ``v_*`` are the gradients of the raw forward outputs (alpha = 1 - T_final, depth =
-    sum w t, distortion raw). ``out_entry_grads`` [M, 21 + C] (zero-initialised) receives
-    per intersection entry its Gaussian's gradient summed over the tile's pixels.
+    sum w t, distortion raw). ``out_entry_grads`` [M, 21 + C] receives per intersection
+    entry its Gaussian's gradient summed over the tile's pixels; as in the EWA kernel, only
+    the rows of entries that reach a pixel are written, and flagged in ``out_written`` [M].
     """
     dtype = geom.dtype
     half = consts[C_HALF]
@@ -464,6 +466,7 @@ def backward_kernel(
                         gc += col[k] * d
                         dcol[k] += w * d
                     p_gc[p] = gc
+            out_written[j] = 1
             for k in range(n_ch):
                 out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W

@@ -255,12 +255,15 @@ def backward_kernel(
     v_render,
     v_alpha,
     out_entry_grads,
+    out_written,
 ):
     """Back-to-front gradients, one tile per ``prange`` iteration.
 
-    ``out_entry_grads`` [M, 6 + C] (zero-initialised) receives per intersection entry the
-    gradient of its Gaussian summed over the tile's pixels: columns mean x, mean y,
-    conic a, b, c, opacity, then the C colours.
+    ``out_entry_grads`` [M, 6 + C] receives per intersection entry the gradient of its
+    Gaussian summed over the tile's pixels: columns mean x, mean y, conic a, b, c, opacity,
+    then the C colours. Only the rows of entries that reach a pixel with a gradient are
+    written, and flagged in ``out_written`` [M] (zero-initialised): the others are left as
+    they are (no zeroing of the big array, and :func:`reduce_entries` reads only the flagged).
     """
     dtype = means2d.dtype
     half = consts[C_HALF]
@@ -367,6 +370,7 @@ def backward_kernel(
                         dcol[k] += w * d
                         rec[p, k] = r + alpha * diff
                     dot[p] = dt
+            out_written[j] = 1
             for k in range(n_ch):
                 out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
             g_mx = zero
@@ -418,11 +422,13 @@ def group_entries_by_id(flatten_ids, n_gaussians):
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def reduce_entries(entry_grads, offsets, order, out):
-    """out[g] += sum of entry_grads over the entries of Gaussian g (fixed order)."""
+def reduce_entries(entry_grads, written, offsets, order, out):
+    """out[g] += sum of entry_grads over the written entries of Gaussian g (fixed order)."""
     n_cols = entry_grads.shape[1]
     for g in prange(out.shape[0]):
         for e in range(offsets[g], offsets[g + 1]):
             j = order[e]
+            if written[j] == 0:
+                continue
             for k in range(n_cols):
                 out[g, k] += entry_grads[j, k]

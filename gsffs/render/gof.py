@@ -403,14 +403,17 @@ class _RasterizeGof(torch.autograd.Function):
         grads = np.zeros((n, G.N_GRAD_FIXED + n_ch), colors.dtype)
         with _ThreadCount(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                entry = np.zeros((ids.shape[0], G.N_GRAD_FIXED + n_ch), colors.dtype)
+                # Rows of entries that reach no pixel are neither written nor read (see
+                # _numba_kernels.backward_kernel): no zeroing of the [M, 21 + C] array.
+                entry = np.empty((ids.shape[0], G.N_GRAD_FIXED + n_ch), colors.dtype)
+                written = np.zeros(ids.shape[0], np.uint8)
                 G.backward_kernel(
                     params, bounds, opac, colors, bg, rx, ry, offs, ids, width, height, tile_size,
                     _consts(colors.dtype, near, far), t_final_t.numpy(), d1.numpy(),
-                    d2.numpy(), mref.numpy(), last.numpy(), med_pos.numpy(), *vs, entry,
+                    d2.numpy(), mref.numpy(), last.numpy(), med_pos.numpy(), *vs, entry, written,
                 )  # fmt: skip
                 offsets, order = K.group_entries_by_id(ids, n)
-                K.reduce_entries(entry, offsets, order, grads)
+                K.reduce_entries(entry, written, offsets, order, grads)
         if ctx.stats is not None:
             ctx.stats["pairs_backward"] = int(last.sum())
         g = torch.from_numpy(grads)

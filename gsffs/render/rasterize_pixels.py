@@ -200,7 +200,9 @@ class _RasterizeToPixels(torch.autograd.Function):
         grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
         with _ThreadCount(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                entry_grads = np.zeros((ids.shape[0], K.N_GRAD_FIXED + n_ch), dtype)
+                # Only the rows the kernel flags in ``written`` are filled and read.
+                entry_grads = np.empty((ids.shape[0], K.N_GRAD_FIXED + n_ch), dtype)
+                written = np.zeros(ids.shape[0], np.uint8)
                 K.backward_kernel(
                     means2d,
                     conics,
@@ -218,9 +220,10 @@ class _RasterizeToPixels(torch.autograd.Function):
                     v_render_np,
                     v_alpha_np,
                     entry_grads,
+                    written,
                 )
                 offsets, order = K.group_entries_by_id(ids, n)
-                K.reduce_entries(entry_grads, offsets, order, grads)
+                K.reduce_entries(entry_grads, written, offsets, order, grads)
         if ctx.stats is not None:
             active = (v_render != 0).any(-1) | (v_alpha != 0)  # as the kernel skips the rest
             ctx.stats["pairs_backward"] = int(last_t[active].sum())
