@@ -1,6 +1,7 @@
 """Backward cost of a loss on sampled pixels against one on the whole image (EWA, numba).
 
-The EWA backward kernel skips the pixels whose upstream gradient is zero, so a loss that
+The EWA backward kernel skips the pixels whose upstream gradient is zero, and both backward
+kernels fill and reduce only the per-entry gradient rows that reach a pixel, so a loss that
 reads a few sampled pixels (the joint phase's cross-view render: ~1k pixel pairs per level)
 pays for those pixels, not for the image. This measures forward + backward with a dense
 upstream gradient and with one on ``--pixels`` random pixels, alternating in one process (the
@@ -13,14 +14,11 @@ of the joint phase's full-resolution render (RGB + 16 features + K scores).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from render import calibrate_scale, make_scene  # noqa: E402
+from render import calibrate_scale, make_scene
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -39,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     import numba
     import torch
 
+    from gsffs.atomic import write_json_atomic, write_text_atomic
     from gsffs.render import rasterize
 
     torch.set_num_threads(args.threads)
@@ -95,10 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     print(md)
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    for target, text in ((path, json.dumps(result, indent=1)), (path.with_suffix(".md"), md)):
-        tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(target)
+    write_json_atomic(path, result)
+    write_text_atomic(path.with_suffix(".md"), md)
     return 0
 
 

@@ -326,7 +326,7 @@ def backward_kernel(
             last[p] = last_ids[y, x]
             max_last = max(max_last, last_ids[y, x])
             extra[p] = (v_alpha[y, x] - bgdot) * tf
-        n_pix = n_act
+        n_pix = n_act  # from here on, the tile's active pixels only
 
         for jl in range(max_last - 1, -1, -1):
             j = start + jl

@@ -48,10 +48,9 @@ from torch import Tensor
 
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import _numba_gof as G
-from gsffs.render import _numba_kernels as K
 from gsffs.render.binning import bin_gaussians
 from gsffs.render.projection import project_gaussians
-from gsffs.render.rasterize_pixels import _np, _ThreadCount
+from gsffs.render.rasterize_pixels import _entry_buffers, _np, _sum_entries, _ThreadCount
 from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 __all__ = [
@@ -403,17 +402,13 @@ class _RasterizeGof(torch.autograd.Function):
         grads = np.zeros((n, G.N_GRAD_FIXED + n_ch), colors.dtype)
         with _ThreadCount(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                # Rows of entries that reach no pixel are neither written nor read (see
-                # _numba_kernels.backward_kernel): no zeroing of the [M, 21 + C] array.
-                entry = np.empty((ids.shape[0], G.N_GRAD_FIXED + n_ch), colors.dtype)
-                written = np.zeros(ids.shape[0], np.uint8)
+                entry, written = _entry_buffers(len(ids), G.N_GRAD_FIXED + n_ch, colors.dtype)
                 G.backward_kernel(
                     params, bounds, opac, colors, bg, rx, ry, offs, ids, width, height, tile_size,
                     _consts(colors.dtype, near, far), t_final_t.numpy(), d1.numpy(),
                     d2.numpy(), mref.numpy(), last.numpy(), med_pos.numpy(), *vs, entry, written,
                 )  # fmt: skip
-                offsets, order = K.group_entries_by_id(ids, n)
-                K.reduce_entries(entry, written, offsets, order, grads)
+                _sum_entries(entry, written, ids, grads)
         if ctx.stats is not None:
             ctx.stats["pairs_backward"] = int(last.sum())
         g = torch.from_numpy(grads)

@@ -141,6 +141,23 @@ def _prepare(
     return (*arrays, bg, offs, ids)
 
 
+def _entry_buffers(n_entries: int, n_cols: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Per intersection entry, a gradient row for a backward kernel and its written flag.
+
+    The kernels fill (and flag) only the rows of entries that reach a pixel with a gradient,
+    and :func:`_sum_entries` reads only flagged rows, so the big array is not zeroed.
+    """
+    return np.empty((n_entries, n_cols), dtype), np.zeros(n_entries, np.uint8)
+
+
+def _sum_entries(
+    entry_grads: np.ndarray, written: np.ndarray, flatten_ids: np.ndarray, out: np.ndarray
+) -> None:
+    """out[g] += the written entry rows of Gaussian g, in a fixed order (deterministic)."""
+    offsets, order = K.group_entries_by_id(flatten_ids, out.shape[0])
+    K.reduce_entries(entry_grads, written, offsets, order, out)
+
+
 class _RasterizeToPixels(torch.autograd.Function):
     @staticmethod
     def forward(
@@ -200,9 +217,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
         with _ThreadCount(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                # Only the rows the kernel flags in ``written`` are filled and read.
-                entry_grads = np.empty((ids.shape[0], K.N_GRAD_FIXED + n_ch), dtype)
-                written = np.zeros(ids.shape[0], np.uint8)
+                entry_grads, written = _entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
                 K.backward_kernel(
                     means2d,
                     conics,
@@ -222,8 +237,7 @@ class _RasterizeToPixels(torch.autograd.Function):
                     entry_grads,
                     written,
                 )
-                offsets, order = K.group_entries_by_id(ids, n)
-                K.reduce_entries(entry_grads, written, offsets, order, grads)
+                _sum_entries(entry_grads, written, ids, grads)
         if ctx.stats is not None:
             active = (v_render != 0).any(-1) | (v_alpha != 0)  # as the kernel skips the rest
             ctx.stats["pairs_backward"] = int(last_t[active].sum())
