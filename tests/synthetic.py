@@ -40,11 +40,25 @@ def make_scene(
     height: int = 48,
     seed: int = 0,
     focal: float = 60.0,
+    layout: str = "box",
 ) -> Path:
-    """``n_gaussians`` coloured Gaussians in a 2 x 1.4 x 0.6 box seen by ``n_views`` cameras on
-    an arc 3 units away, fx = fy = ``focal`` px; every fourth view from the second is a query."""
+    """``n_gaussians`` coloured Gaussians seen by ``n_views`` cameras on an arc 3 units away
+    (looking at the origin), fx = fy = ``focal`` px; every fourth view from the second is a
+    query. ``layout``: "box" fills a 2 x 1.4 x 0.6 box; "layers" puts 60 % of them on a back
+    wall (z 0.5..0.7) and the rest in six clumps in front (z -0.9..-0.4), so that what the
+    cameras see spans depths 2.3..3.7 with gaps between them (parallax, as in a room)."""
     rng = np.random.default_rng(seed)
-    means = rng.uniform(-1, 1, (n_gaussians, 3)) * np.array([1.0, 0.7, 0.3])
+    if layout == "box":
+        means = rng.uniform(-1, 1, (n_gaussians, 3)) * np.array([1.0, 0.7, 0.3])
+    elif layout == "layers":
+        n_wall = int(0.6 * n_gaussians)
+        wall = rng.uniform(-1, 1, (n_wall, 3)) * np.array([1.4, 0.9, 0.1]) + [0, 0, 0.6]
+        clumps = rng.uniform(-1, 1, (6, 3)) * np.array([0.8, 0.45, 0.25]) + [0, 0, -0.65]
+        front = clumps[rng.integers(0, 6, n_gaussians - n_wall)]
+        front = front + rng.normal(scale=0.12, size=front.shape)
+        means = np.concatenate([wall, front])
+    else:
+        raise ValueError(f"layout must be 'box' or 'layers', got {layout!r}")
     scales = np.exp(rng.uniform(np.log(0.04), np.log(0.12), (n_gaussians, 3)))
     quats = rng.normal(size=(n_gaussians, 4))
     colors = rng.uniform(0.05, 0.95, (n_gaussians, 3))
@@ -115,3 +129,46 @@ def perturb_pose(w2c: np.ndarray, deg: float, shift: float, seed: int) -> np.nda
     direction = torch.randn(3, generator=g, dtype=torch.float64)
     xi = torch.cat([direction / direction.norm() * shift, axis / axis.norm() * math.radians(deg)])
     return se3_exp(xi).numpy() @ w2c
+
+
+# The localization pipeline's test scene and training (tests/test_localize_pipeline.py; the
+# benchmark benchmarks/synthetic_refinement.py trains the same). Focal length 100 px: ~1.7 px
+# per degree on the 96x72 image.
+PIPELINE_SCENE = dict(n_views=12, width=96, height=72, focal=100.0, layout="layers")
+PIPELINE_TRAINING = {
+    **SHORT_GEOMETRY,
+    "geometry.iterations": 200,
+    "total_iterations": 700,
+    "n_threads": 1,
+    "features.coarse_resolution": 32,
+    "features.fine_resolution": 64,
+    "features.num_classes": 8,
+    "features.num_pairs": 256,
+}
+
+
+def perturbed_trials(localizer, scene, deg: float = 5.0, shift: float = 0.08) -> list[dict]:
+    """Refine two random perturbations of each query (``deg`` degrees, ``shift`` times the
+    median camera distance); per trial the pose errors before and after, and the result."""
+    from gsffs.geometry import rotation_error_deg, translation_error
+
+    dist = scene.scale_facts()["median_camera_distance"]
+    queries = scene.split("query")
+    trials = []
+    for k, i in enumerate(queries + queries):
+        gt = scene.w2c[i]
+        init = perturb_pose(gt, deg, shift * dist, seed=k)
+        result, info = localizer.localize(i, [init])
+        trials.append(
+            {
+                "query": i,
+                "init": init,
+                "w2c": result.w2c,
+                "info": info,
+                "r_before": rotation_error_deg(init, gt),
+                "t_before": translation_error(init, gt),
+                "r_after": rotation_error_deg(result.w2c, gt),
+                "t_after": translation_error(result.w2c, gt),
+            }
+        )
+    return trials

@@ -1,7 +1,6 @@
 """GSFFs-PR Feature and Privacy on a small scene trained in the test (geometry + joint phase):
-feature refinement brings a perturbed pose at least 3x closer to the truth, privacy refinement
-2x (the issue asks 3x: see its test), and the private scene localizes as the in-memory private
-view of the full model."""
+feature and privacy refinement both bring a perturbed pose at least 3x closer to the truth, and
+the private scene localizes as the in-memory private view of the full model."""
 
 from __future__ import annotations
 
@@ -9,25 +8,24 @@ import dataclasses
 
 import numpy as np
 import pytest
-from synthetic import SHORT_GEOMETRY, make_scene, perturb_pose
+from synthetic import PIPELINE_SCENE, PIPELINE_TRAINING, make_scene, perturb_pose, perturbed_trials
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.errors import InputError
-from gsffs.geometry import rotation_error_deg, translation_error
 from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
 from gsffs.localize.private_scene import PrivateScene, export_private
 from gsffs.model.scene_file import load_scene_model
 from gsffs.train.config import profile
 from gsffs.train.trainer import Trainer
 
-# Focal length 100 px: the scene's box then spans most of the 96x72 image (~1.7 px per degree),
-# so that the 8 learnt labels pin the pose better; at 60 px (the box in ~40 % of the width)
-# the privacy ratio of _errors was 2.2-2.5x over three trainings, at 100 px 2.7-3.8x over four
-# training seeds (feature: 9-20x); the fixture trains in ~150 s instead of ~115 s (more pixels
-# are covered).
-GEOMETRY, TOTAL = 200, 700
-FOCAL = 100.0
+# The scene (synthetic.PIPELINE_SCENE) has depth structure: a back wall and clumps in front
+# (layout "layers"). On the former box of confetti (2 x 1.4 x 0.6, whose visible surface is
+# nearly a plane 3 units away) a rotation and a sideways shift of the camera give almost the
+# same image: privacy refinement aligned the projected Gaussian centres to 0.2-0.5 px median
+# and still ended 1-2.8 deg off, a ratio of 2.7-3.8x over four training seeds. With the layers
+# the same four seeds gave privacy 9.5-11.7x in rotation and feature 28-39x
+# (benchmarks/results/synthetic_refinement.md).
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -45,20 +43,8 @@ def one_numba_thread():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, one_numba_thread):
     root = tmp_path_factory.mktemp("pipeline")
-    data = make_scene(root / "data", n_views=12, width=96, height=72, focal=FOCAL)
-    cfg = apply_overrides(
-        profile("cpu"),
-        {
-            **SHORT_GEOMETRY,
-            "geometry.iterations": GEOMETRY,
-            "total_iterations": TOTAL,
-            "n_threads": 1,
-            "features.coarse_resolution": 32,
-            "features.fine_resolution": 64,
-            "features.num_classes": 8,
-            "features.num_pairs": 256,
-        },
-    )
+    data = make_scene(root / "data", **PIPELINE_SCENE)
+    cfg = apply_overrides(profile("cpu"), PIPELINE_TRAINING)
     scene = load_scene(data)
     Trainer(scene, cfg, root / "run").train(progress=False)
     model = load_scene_model(root / "run")
@@ -66,20 +52,15 @@ def trained(tmp_path_factory, one_numba_thread):
     return scene, model, PrivateScene.load(root / "private.safetensors")
 
 
-def _errors(localizer: Localizer, scene, deg: float = 5.0, shift: float = 0.08):
+def _errors(localizer: Localizer, scene):
     """Median rotation / translation error before and after refinement, over two random
-    perturbations of each query (six trials: the median of three moved by +-20 % between
-    trainings that differ only in a learning rate)."""
-    dist = scene.scale_facts()["median_camera_distance"]
-    before, after = [], []
-    queries = scene.split("query")
-    for k, i in enumerate(queries + queries):
-        gt = scene.w2c[i]
-        init = perturb_pose(gt, deg, shift * dist, seed=k)
-        result, info = localizer.localize(i, [init])
-        assert info["seconds"] > 0 and info["levels"], info
-        before.append((rotation_error_deg(init, gt), translation_error(init, gt)))
-        after.append((rotation_error_deg(result.w2c, gt), translation_error(result.w2c, gt)))
+    perturbations (5 deg, 8 % of the scene distance) of each query (six trials: the median of
+    three moved by +-20 % between trainings that differ only in a learning rate)."""
+    trials = perturbed_trials(localizer, scene)
+    for t in trials:
+        assert t["info"]["seconds"] > 0 and t["info"]["levels"], t["info"]
+    before = [(t["r_before"], t["t_before"]) for t in trials]
+    after = [(t["r_after"], t["t_after"]) for t in trials]
     return np.median(before, 0), np.median(after, 0)
 
 
@@ -90,17 +71,13 @@ def test_feature_refinement_reduces_the_pose_error_3x(trained):
     assert r1 < r0 / 3 and t1 < t0 / 3, (r0, r1, t0, t1)
 
 
-def test_privacy_refinement_reduces_the_pose_error(trained):
-    """From the private file, cpu profile (L-BFGS, label smoothing 0.5): at least 2x closer in
-    rotation and translation. The issue's 3x held for three of four training seeds of this
-    fixture (rotation / translation 3.81 / 3.65, 3.62 / 3.36, 2.68 / 2.52, 3.50 / 3.38), and for
-    three of four with twice the joint iterations, so it is not asserted. Started at the true
-    pose, refinement stays within ~0.4 deg (the label maps are right); from 5 deg some trials
-    stop 2-3 deg short, where the label loss falls ~1 % over 4 deg with bumps of ~0.05 %."""
+def test_privacy_refinement_reduces_the_pose_error_3x(trained):
+    """From the private file, cpu profile (L-BFGS, label smoothing 0.5): at least 3x closer in
+    rotation and translation (four training seeds of this fixture: 9.5-11.7x / 11-14x)."""
     scene, _, private = trained
     localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
     (r0, t0), (r1, t1) = _errors(localizer, scene)
-    assert r1 < r0 / 2 and t1 < t0 / 2, (r0, r1, t0, t1)
+    assert r1 < r0 / 3 and t1 < t0 / 3, (r0, r1, t0, t1)
 
 
 def test_private_file_and_in_memory_private_view_agree(trained):
