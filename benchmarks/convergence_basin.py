@@ -1,0 +1,158 @@
+"""How far off may the initial pose be? Refinement from the true pose of every query, moved by
+a fixed rotation (about a random axis) and a translation (in a random direction) proportional
+to it, per mode and perturbation size.
+
+Runs the ``gsffs localize`` refinement (Localizer, cpu profile) on a trained run and reports,
+per mode and perturbation, the median rotation / relative translation error after refinement
+and the share of queries that end within 2 deg / 2 % of the scene distance (and within
+5 deg / 5 %). The perturbations are seeded per query, so every mode sees the same starts.
+Writes JSON + a markdown table.
+
+    python benchmarks/convergence_basin.py --run RUN [--data PATH] [--downscale 8]
+        [--modes feature privacy] [--degrees 5 10 20] [--shift-per-degree 0.01]
+        [--threads 2] [--json benchmarks/results/convergence_basin_fox.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "fox"
+
+
+def perturbed(w2c: np.ndarray, deg: float, shift: float, rng: np.random.Generator) -> np.ndarray:
+    """w2c rotated by ``deg`` about a random axis and moved by ``shift`` (scene units) in a
+    random direction, both applied on the left (in the camera frame)."""
+    import torch
+
+    from gsffs.geometry import se3_exp
+
+    axis, direction = rng.normal(size=3), rng.normal(size=3)
+    xi = np.concatenate(
+        [
+            direction / np.linalg.norm(direction) * shift,
+            axis / np.linalg.norm(axis) * math.radians(deg),
+        ]
+    )
+    return se3_exp(torch.as_tensor(xi)).numpy() @ w2c
+
+
+def run(args: argparse.Namespace) -> dict:
+    import numba
+    import torch
+
+    from gsffs.data import load_scene
+    from gsffs.geometry import rotation_error_deg, translation_error
+    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, resolve_model
+
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    scene = load_scene(args.data, downscale=args.downscale)
+    model = resolve_model(args.run)
+    queries = scene.split("query")
+    rows = []
+    for mode in args.modes:
+        loc = Localizer(model, scene, mode, LOCALIZE_PROFILES["cpu"], n_threads=args.threads)
+        for deg in args.degrees:
+            shift = args.shift_per_degree * deg * loc.distance
+            t0 = time.perf_counter()
+            errors = []
+            for k, i in enumerate(queries):
+                gt = scene.w2c[i]
+                init = perturbed(gt, deg, shift, np.random.default_rng([int(deg * 1000), k]))
+                best, _ = loc.localize(i, [init])
+                errors.append(
+                    (
+                        rotation_error_deg(best.w2c, gt),
+                        translation_error(best.w2c, gt) / loc.distance,
+                    )
+                )
+            e = np.array(errors)
+            row = {
+                "mode": mode,
+                "start_deg": deg,
+                "start_t_rel": shift / loc.distance,
+                "median_r_deg": float(np.median(e[:, 0])),
+                "median_t_rel": float(np.median(e[:, 1])),
+                "within_2": float(np.mean((e[:, 0] < 2) & (e[:, 1] < 0.02))),
+                "within_5": float(np.mean((e[:, 0] < 5) & (e[:, 1] < 0.05))),
+                "seconds_per_query": (time.perf_counter() - t0) / len(queries),
+                "r_deg": e[:, 0].tolist(),
+                "t_rel": e[:, 1].tolist(),
+            }
+            rows.append(row)
+            print(
+                f"[basin] {mode} {deg:g} deg / {100 * row['start_t_rel']:.0f} %: median "
+                f"{row['median_r_deg']:.2f} deg / {100 * row['median_t_rel']:.2f} %, within "
+                f"2 deg / 2 %: {100 * row['within_2']:.0f} %",
+                flush=True,
+            )
+    return {
+        "data": str(args.data),
+        "downscale": args.downscale,
+        "run": str(args.run),
+        "threads": args.threads,
+        "queries": len(queries),
+        "rows": rows,
+    }
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        f"Convergence basin: {report['data']} at 1/{report['downscale']:g}, "
+        f"{report['queries']} queries, localization profile cpu, {report['threads']} thread(s); "
+        "starts = true pose rotated about a random axis and moved in a random direction.",
+        "",
+        "| mode | start (deg / % of scene dist) | median R after (deg) | median t after (%) "
+        "| within 2 deg / 2 % | within 5 deg / 5 % | s / query |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in report["rows"]:
+        lines.append(
+            f"| {r['mode']} | {r['start_deg']:g} / {100 * r['start_t_rel']:.0f} "
+            f"| {r['median_r_deg']:.2f} | {100 * r['median_t_rel']:.2f} "
+            f"| {100 * r['within_2']:.0f} % | {100 * r['within_5']:.0f} % "
+            f"| {r['seconds_per_query']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    from gsffs.atomic import write_json_atomic, write_text_atomic
+
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--run", required=True, help="trained run with a feature field")
+    ap.add_argument("--data", default=str(DEFAULT_DATA))
+    ap.add_argument("--downscale", type=float, default=8)
+    ap.add_argument("--modes", nargs="+", default=["feature", "privacy"])
+    ap.add_argument("--degrees", nargs="+", type=float, default=[5.0, 10.0, 20.0])
+    ap.add_argument(
+        "--shift-per-degree",
+        type=float,
+        default=0.01,
+        help="translation per degree of rotation, as a fraction of the scene distance",
+    )
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--json", type=Path, default=ROOT / "benchmarks" / "results" / "convergence_basin_fox.json"
+    )
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    report = run(args)
+    report["total_seconds"] = time.perf_counter() - t0
+    table = markdown(report)
+    print(table)
+    write_json_atomic(args.json, report)
+    write_text_atomic(args.json.with_suffix(".md"), table)
+
+
+if __name__ == "__main__":
+    main()
