@@ -284,6 +284,25 @@ def test_threads_give_identical_results():
         assert torch.equal(a, b)
 
 
+def test_backward_workspace_carries_nothing_between_calls():
+    """The backward's entry rows live in a reused workspace: a call after bigger, smaller
+    and float64 ones (which grow it and leave other values in it) gives the same gradients."""
+    small, big = make_scene(120, 40, 30, 3, seed=4), make_scene(500, 70, 50, 50, seed=9)
+    wide = make_scene(60, 30, 20, 7, seed=2, dtype=torch.float64)
+
+    def grads(scene):
+        gen = torch.Generator().manual_seed(0)
+        h, w, c = scene["height"], scene["width"], scene["colors"].shape[1]
+        v_render = torch.randn(h, w, c, generator=gen, dtype=scene["colors"].dtype)
+        bg = torch.zeros(c, dtype=scene["colors"].dtype)
+        return _grads(rasterize_to_pixels, scene, bg, v_render, torch.ones(h, w, dtype=bg.dtype))
+
+    first = grads(small)
+    grads(big), grads(wide)
+    for a, b in zip(first, grads(small), strict=True):
+        assert torch.equal(a, b)
+
+
 def test_n_threads_restored():
     import numba
 

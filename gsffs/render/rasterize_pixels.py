@@ -19,6 +19,8 @@ The module function :func:`count_pairs` gives the same forward figure without gr
 
 from __future__ import annotations
 
+import threading
+
 import numba
 import numpy as np
 import torch
@@ -141,13 +143,31 @@ def _prepare(
     return (*arrays, bg, offs, ids)
 
 
+# Per-thread scratch memory for the entry rows of the backward kernels (see _entry_buffers).
+_WORKSPACE = threading.local()
+_WORKSPACE_GROWTH = 1.25
+
+
 def _entry_buffers(n_entries: int, n_cols: int, dtype) -> tuple[np.ndarray, np.ndarray]:
     """Per intersection entry, a gradient row for a backward kernel and its written flag.
 
     The kernels fill (and flag) only the rows of entries that reach a pixel with a gradient,
-    and :func:`_sum_entries` reads only flagged rows, so the big array is not zeroed.
+    and :func:`_sum_entries` reads only flagged rows, so the big array is not zeroed. Nor is
+    it allocated per call: the rows are a view into a per-thread workspace that grows to the
+    largest size asked for (x1.25) and is kept. A fresh array of this size (100-200 MB at the
+    working resolutions) lies above the allocator's mmap threshold, so the OS maps and faults
+    in its pages anew on every backward: ~11 % of a 30k-Gaussian 320x240 backward here, and
+    occasional 4x outliers (one-process A/B, see the commit). Stale rows from an earlier call
+    are never read (the flags are fresh zeros).
     """
-    return np.empty((n_entries, n_cols), dtype), np.zeros(n_entries, np.uint8)
+    dtype = np.dtype(dtype)
+    nbytes = n_entries * n_cols * dtype.itemsize
+    buf = getattr(_WORKSPACE, "buffer", None)
+    if buf is None or buf.nbytes < nbytes:
+        buf = np.empty(int(nbytes * _WORKSPACE_GROWTH) + 64, np.uint8)
+        _WORKSPACE.buffer = buf
+    rows = buf[:nbytes].view(dtype).reshape(n_entries, n_cols)
+    return rows, np.zeros(n_entries, np.uint8)
 
 
 def _sum_entries(
