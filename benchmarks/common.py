@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
+
+FOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"
 
 
 def peak_rss_mib() -> float:
@@ -14,3 +17,36 @@ def peak_rss_mib() -> float:
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def add_trained_run_arguments(ap: argparse.ArgumentParser) -> None:
+    """--run (a trained run with a feature field), --data (fox), --downscale, --threads."""
+    ap.add_argument("--run", required=True, help="trained run with a feature field")
+    ap.add_argument("--data", default=str(FOX))
+    ap.add_argument("--downscale", type=float, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+
+
+def open_trained_run(args: argparse.Namespace):
+    """Set torch / numba to ``args.threads`` and load (scene, model) of ``args``."""
+    import numba
+    import torch
+
+    from gsffs.data import load_scene
+    from gsffs.localize.pipeline import resolve_model
+
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    return load_scene(args.data, downscale=args.downscale), resolve_model(args.run)
+
+
+def write_report(json_path: str | Path, report: dict, table: str) -> None:
+    """Print the markdown table and write the report as JSON with the table beside it (.md),
+    both atomically."""
+    from gsffs.atomic import write_json_atomic, write_text_atomic
+
+    print(table)
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(json_path, report)
+    write_text_atomic(json_path.with_suffix(".md"), table)

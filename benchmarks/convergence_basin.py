@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import add_trained_run_arguments, open_trained_run, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "fox"
 
 
 def perturbed(w2c: np.ndarray, deg: float, shift: float, rng: np.random.Generator) -> np.ndarray:
@@ -44,17 +44,10 @@ def perturbed(w2c: np.ndarray, deg: float, shift: float, rng: np.random.Generato
 
 
 def run(args: argparse.Namespace) -> dict:
-    import numba
-    import torch
-
-    from gsffs.data import load_scene
     from gsffs.geometry import rotation_error_deg, translation_error
-    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, resolve_model
+    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
 
-    torch.set_num_threads(args.threads)
-    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
-    scene = load_scene(args.data, downscale=args.downscale)
-    model = resolve_model(args.run)
+    scene, model = open_trained_run(args)
     queries = scene.split("query")
     rows = []
     for mode in args.modes:
@@ -124,14 +117,10 @@ def markdown(report: dict) -> str:
 
 
 def main() -> None:
-    from gsffs.atomic import write_json_atomic, write_text_atomic
-
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--run", required=True, help="trained run with a feature field")
-    ap.add_argument("--data", default=str(DEFAULT_DATA))
-    ap.add_argument("--downscale", type=float, default=8)
+    add_trained_run_arguments(ap)
     ap.add_argument("--modes", nargs="+", default=["feature", "privacy"])
     ap.add_argument("--degrees", nargs="+", type=float, default=[5.0, 10.0, 20.0])
     ap.add_argument(
@@ -140,7 +129,6 @@ def main() -> None:
         default=0.01,
         help="translation per degree of rotation, as a fraction of the scene distance",
     )
-    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument(
         "--json", type=Path, default=ROOT / "benchmarks" / "results" / "convergence_basin_fox.json"
     )
@@ -148,10 +136,7 @@ def main() -> None:
     t0 = time.perf_counter()
     report = run(args)
     report["total_seconds"] = time.perf_counter() - t0
-    table = markdown(report)
-    print(table)
-    write_json_atomic(args.json, report)
-    write_text_atomic(args.json.with_suffix(".md"), table)
+    write_report(args.json, report, markdown(report))
 
 
 if __name__ == "__main__":

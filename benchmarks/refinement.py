@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from common import add_trained_run_arguments, open_trained_run, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "fox"
 
 # name -> overrides of the cpu localization profile
 SCHEDULES = {
@@ -36,17 +35,10 @@ PRIVACY_SCHEDULES = {"L-BFGS 20 + 30, plain CE (label_smoothing 0)": dict(label_
 
 
 def run(args: argparse.Namespace) -> dict:
-    import numba
-    import torch
-
-    from gsffs.data import load_scene
     from gsffs.geometry import rotation_error_deg, translation_error
-    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses, resolve_model
+    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses
 
-    torch.set_num_threads(args.threads)
-    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
-    scene = load_scene(args.data, downscale=args.downscale)
-    model = resolve_model(args.run)
+    scene, model = open_trained_run(args)
     queries = scene.split("query")[: args.queries]
     rows = {}
     starts = None
@@ -118,25 +110,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--run", required=True, help="trained run with a feature field")
-    ap.add_argument("--data", default=str(DEFAULT_DATA))
-    ap.add_argument("--downscale", type=float, default=8)
+    add_trained_run_arguments(ap)
     ap.add_argument("--mode", default="feature", choices=["feature", "privacy", "photometric"])
     ap.add_argument("--queries", type=int, default=6, help="the first N query views")
-    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="default benchmarks/results/refinement_<mode>")
     args = ap.parse_args()
     t0 = time.perf_counter()
     report = run(args)
     report["total_seconds"] = time.perf_counter() - t0
     out = Path(args.json or ROOT / "benchmarks" / "results" / f"refinement_{args.mode}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from gsffs.atomic import write_text_atomic
-
-    write_text_atomic(out, json.dumps(report, indent=2))
-    table = markdown(report)
-    write_text_atomic(out.with_suffix(".md"), table)
-    print(table)
+    write_report(out, report, markdown(report))
 
 
 if __name__ == "__main__":

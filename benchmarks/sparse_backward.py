@@ -18,6 +18,7 @@ import statistics
 import time
 from pathlib import Path
 
+from common import write_report
 from render import calibrate_scale, make_scene
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -37,7 +38,6 @@ def main(argv: list[str] | None = None) -> int:
     import numba
     import torch
 
-    from gsffs.atomic import write_json_atomic, write_text_atomic
     from gsffs.render import rasterize
 
     torch.set_num_threads(args.threads)
@@ -90,12 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for k in ("dense gradient", "sparse gradient"):
         lines.append(f"| {k.split()[0]} | {med[k]:.0f} | {med[k] - fwd:.0f} |")
-    md = "\n".join(lines) + "\n"
-    print(md)
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, result)
-    write_text_atomic(path.with_suffix(".md"), md)
+    write_report(args.json, result, "\n".join(lines) + "\n")
     return 0
 
 

@@ -26,6 +26,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+from common import write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,8 +120,6 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main() -> None:
-    from gsffs.atomic import write_json_atomic, write_text_atomic
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--layouts", nargs="+", default=["box", "layers"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
@@ -145,10 +144,7 @@ def main() -> None:
                 flush=True,
             )
     rows.sort(key=lambda r: (args.layouts.index(r["layout"]), r["seed"]))
-    table = markdown(rows)
-    print(table)
-    write_json_atomic(args.json, {"workers": args.workers, "rows": rows})
-    write_text_atomic(args.json.with_suffix(".md"), table)
+    write_report(args.json, {"workers": args.workers, "rows": rows}, markdown(rows))
 
 
 if __name__ == "__main__":

@@ -298,7 +298,8 @@ def test_backward_workspace_carries_nothing_between_calls():
         return _grads(rasterize_to_pixels, scene, bg, v_render, torch.ones(h, w, dtype=bg.dtype))
 
     first = grads(small)
-    grads(big), grads(wide)
+    grads(big)  # grows the workspace and fills it with other rows
+    grads(wide)  # float64 rows over the same memory
     for a, b in zip(first, grads(small), strict=True):
         assert torch.equal(a, b)
 

@@ -154,11 +154,12 @@ def _entry_buffers(n_entries: int, n_cols: int, dtype) -> tuple[np.ndarray, np.n
     The kernels fill (and flag) only the rows of entries that reach a pixel with a gradient,
     and :func:`_sum_entries` reads only flagged rows, so the big array is not zeroed. Nor is
     it allocated per call: the rows are a view into a per-thread workspace that grows to the
-    largest size asked for (x1.25) and is kept. A fresh array of this size (100-200 MB at the
-    working resolutions) lies above the allocator's mmap threshold, so the OS maps and faults
-    in its pages anew on every backward: ~11 % of a 30k-Gaussian 320x240 backward here, and
-    occasional 4x outliers (one-process A/B, see the commit). Stale rows from an earlier call
-    are never read (the flags are fresh zeros).
+    largest size asked for (x1.25) and is kept. A fresh array of this size (44 MiB for a fox
+    label render, 122 MiB at the render benchmark's quick point) lies above the allocator's
+    mmap threshold, so the OS maps and faults in its pages anew on every backward: 5-12 % of
+    that quick point's forward + backward here, with occasional 3-5x outliers (one-process
+    A/B, see the commit). Stale rows from an earlier call are never read (the flags are fresh
+    zeros).
     """
     dtype = np.dtype(dtype)
     nbytes = n_entries * n_cols * dtype.itemsize
