@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from gsffs.threads import set_threads
+
 FOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"
 
 
@@ -29,14 +31,11 @@ def add_trained_run_arguments(ap: argparse.ArgumentParser) -> None:
 
 def open_trained_run(args: argparse.Namespace):
     """Set torch / numba to ``args.threads`` and load (scene, model) of ``args``."""
-    import numba
-    import torch
 
     from gsffs.data import load_scene
     from gsffs.localize.pipeline import resolve_model
 
-    torch.set_num_threads(args.threads)
-    numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
+    set_threads(args.threads)
     return load_scene(args.data, downscale=args.downscale), resolve_model(args.run)
 
 

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gsffs.threads import set_threads
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -43,10 +45,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch/numba threads (0 = all)")
     args = ap.parse_args()
     if args.threads:
-        import numba
-
-        torch.set_num_threads(args.threads)
-        numba.set_num_threads(args.threads)
+        set_threads(args.threads)
     rows = []
     torch.manual_seed(0)
     enc = FeatureEncoders()

@@ -35,19 +35,18 @@ from pathlib import Path
 import numpy as np
 from common import peak_rss_mib
 
+from gsffs.threads import set_threads
+
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_RECORD = "benchmark_train.json"  # written into the run folder this benchmark trains
 
 
 def _set_threads(threads: int | None) -> int:
     import cv2
-    import numba
     import torch
 
     if threads:
-        torch.set_num_threads(threads)
-        # numba refuses more threads than NUMBA_NUM_THREADS allowed at import
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        set_threads(threads)
         cv2.setNumThreads(threads)
     return torch.get_num_threads()
 

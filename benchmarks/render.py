@@ -4,7 +4,7 @@ For a grid of (Gaussians) x (image size) x (channels C): forward ms, forward+bac
 (gradients to the pose twist and every Gaussian parameter), (pixel, Gaussian) pairs the
 forward kernel evaluated, pairs per second, peak memory, the same for the torch reference
 where it fits, the error against the reference, and the machine's float32 matmul GFLOP/s
-measured in the same run (so that figures survive a noisy shared machine; METHOD_NOTES 5).
+measured in the same run (so that figures survive a noisy shared machine; docs/method.md §5).
 
 Every point runs in a fresh subprocess (one per backend) whose peak RSS (VmHWM in
 /proc/self/status) is its peak memory; ``rss_base_mb`` is its RSS just before the timed work.
@@ -27,11 +27,13 @@ import sys
 import time
 from pathlib import Path
 
+from gsffs.threads import set_threads
+
 GRID_N = (10_000, 30_000, 100_000)
 GRID_SIZE = ((160, 120), (320, 240), (640, 480))
 GRID_C = (3, 16, 50)
 QUICK = (30_000, 320, 240, 50)
-TARGET_ISECT_PER_TILE = 650  # at the quick point (METHOD_NOTES 5)
+TARGET_ISECT_PER_TILE = 650  # at the quick point (docs/method.md §5)
 # The reference keeps ~15 [pixels x list] float tensors per tile for autograd: skip it
 # above this many dense (pixel, list entry) pairs (~60 bytes each, so ~6 GB).
 REF_MAX_DENSE_PAIRS = 1.0e8
@@ -61,7 +63,7 @@ def matmul_gflops(n: int = 1024, min_time: float = 0.5) -> float:
 
 
 def make_scene(n: int, n_ch: int, width: int, height: int, gauss_scale: float, seed: int = 0):
-    """Random Gaussians in a box in front of an off-centre pinhole camera at the origin."""
+    """Random Gaussians in a box in front of an off-center pinhole camera at the origin."""
     import torch
 
     g = torch.Generator().manual_seed(seed)
@@ -122,8 +124,7 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     from gsffs.render import bin_gaussians, project_gaussians, rasterize, render_at_twist
 
     if threads:
-        torch.set_num_threads(threads)
-        numba.set_num_threads(threads)
+        set_threads(threads)
     gflops = matmul_gflops()
     scene, cam = make_scene(n, n_ch, width, height, gauss_scale)
     viewmat = torch.eye(4)

@@ -1,12 +1,12 @@
 """GoF ray-Gaussian kernels against the EWA kernels: ms and pairs/s, forward and fwd+bwd.
 
-The scene is ``benchmarks/render.py``'s (random Gaussians in front of an off-centre camera,
+The scene is ``benchmarks/render.py``'s (random Gaussians in front of an off-center camera,
 scale calibrated to ~650 intersections per tile at 30k Gaussians, 320x240). Both modes
 rasterize the same tile lists (EWA projection + binning, as GoF bins). Timed: the
 rasterize-to-pixels stage only (projection, binning and the GoF precompute are shared,
 cheap torch work), EWA with C + 1 channels (``rasterize`` blends the depth as one more),
 GoF with C channels plus its normal, depth, median depth and distortion. The machine's
-float32 matmul rate is printed alongside (noisy shared machine, METHOD_NOTES 5).
+float32 matmul rate is printed alongside (noisy shared machine, docs/method.md §5).
 
     python benchmarks/render_gof.py [--n 30000] [--size 320 240] [--channels 16]
 """
@@ -27,6 +27,7 @@ from render import calibrate_scale, make_scene, matmul_gflops  # noqa: E402
 from gsffs.render import bin_gaussians, project_gaussians  # noqa: E402
 from gsffs.render.gof import GOF_NEAR, gof_ray_params, rasterize_gof  # noqa: E402
 from gsffs.render.rasterize_pixels import rasterize_to_pixels  # noqa: E402
+from gsffs.threads import set_threads
 
 
 def _timed(fn, reps: int) -> float:
@@ -49,10 +50,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args()
     if args.threads:
-        import numba
-
-        numba.set_num_threads(args.threads)
-        torch.set_num_threads(args.threads)
+        set_threads(args.threads)
     width, height = args.size
     scale = calibrate_scale()
     (means, quats, scales, opac, channels), cam = make_scene(

@@ -21,6 +21,8 @@ from pathlib import Path
 from common import write_report
 from render import calibrate_scale, make_scene
 
+from gsffs.threads import set_threads
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -35,13 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=str(RESULTS / "sparse_backward.json"))
     args = ap.parse_args(argv)
 
-    import numba
     import torch
 
     from gsffs.render import rasterize
 
-    torch.set_num_threads(args.threads)
-    numba.set_num_threads(args.threads)
+    set_threads(args.threads)
     width, height = (int(v) for v in args.size.split("x"))
     scene, camera = make_scene(args.gaussians, args.channels, width, height, calibrate_scale())
     gen = torch.Generator().manual_seed(0)

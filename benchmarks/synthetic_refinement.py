@@ -1,13 +1,13 @@
 """Feature and privacy refinement on the localization test's synthetic scene, per layout and
 training seed: how much closer to the truth a perturbed pose ends (the test's 3x criterion)
-and how well the refined pose aligns the image (reprojection of the Gaussian centres).
+and how well the refined pose aligns the image (reprojection of the Gaussian centers).
 
 Each job builds the scene of ``tests/test_localize_pipeline.py`` (``synthetic.PIPELINE_SCENE``
 with the given layout), trains it as the test does (``PIPELINE_TRAINING``, one thread, with
 the given seed), exports the private scene and refines the test's six perturbed starts (5 deg,
 8 % of the scene distance) in both modes with the cpu localization profile. Reports the
 median error ratios before / after and the median pixel distance between the scene's Gaussian
-centres projected with the refined and with the true pose: a small reprojection with a large
+centers projected with the refined and with the true pose: a small reprojection with a large
 pose error means the image does not pin the pose (rotation against sideways shift on a
 nearly planar scene). Writes JSON + a markdown table.
 
@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 from common import write_report
 
+from gsffs.threads import set_threads
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -41,7 +43,7 @@ def _synthetic():
 
 
 def _reprojection_px(means: np.ndarray, w2c: np.ndarray, gt: np.ndarray, cam) -> float:
-    """Median distance (px) between the centres in front of the camera projected with w2c
+    """Median distance (px) between the centers in front of the camera projected with w2c
     and with the true pose gt."""
 
     def project(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -56,8 +58,6 @@ def _reprojection_px(means: np.ndarray, w2c: np.ndarray, gt: np.ndarray, cam) ->
 
 
 def job(layout: str, seed: int) -> dict:
-    import numba
-    import torch
 
     from gsffs.configs import apply_overrides
     from gsffs.data import load_scene
@@ -67,8 +67,7 @@ def job(layout: str, seed: int) -> dict:
     from gsffs.train.config import profile
     from gsffs.train.trainer import Trainer
 
-    torch.set_num_threads(1)
-    numba.set_num_threads(1)
+    set_threads(1)
     syn = _synthetic()
     with tempfile.TemporaryDirectory(prefix="gsffs_synref_") as tmp:
         root = Path(tmp)

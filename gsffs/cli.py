@@ -113,7 +113,7 @@ def format_summary(s: dict) -> str:
         "bbox:        "
         + " x ".join(f"{v:.3g}" for v in sc["bbox_extent"])
         + f" (from {sc['bbox_from']})",
-        f"camera dist: {sc['median_camera_distance']:.4g} (median, to the {sc['centre_from']})",
+        f"camera dist: {sc['median_camera_distance']:.4g} (median, to the {sc['center_from']})",
     ]
     if "pseudo_gt" in s["source"]:
         lines.append(f"pseudo-GT:   {s['source']['pseudo_gt']}")

@@ -1,5 +1,5 @@
 """A small posed scene made in the test: coloured Gaussians rendered by gsffs's own rasterizer,
-written as a COLMAP text model (with the Gaussian centres as SfM points) + PNG images, so the
+written as a COLMAP text model (with the Gaussian centers as SfM points) + PNG images, so the
 ordinary reader path loads it."""
 
 from __future__ import annotations

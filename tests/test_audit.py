@@ -23,6 +23,7 @@ from gsffs.audit import (
     split_views,
     train_inverter,
 )
+from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.cli import main
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
@@ -30,7 +31,6 @@ from gsffs.data.synthetic_room import trajectory
 from gsffs.errors import InputError
 from gsffs.geometry import camera_center
 from gsffs.localize.private_scene import export_private
-from gsffs.model.gaussians import load_checkpoint, save_checkpoint
 from gsffs.model.scene_file import load_scene_model
 from gsffs.train.trainer import Trainer
 

@@ -43,7 +43,7 @@ def test_fox_nerf(fox_dir: Path) -> None:
     assert img.shape == (480, 270, 3) and img.dtype == np.float32
     assert 0.0 <= img.min() and img.max() <= 1.0 and img.std() > 0.05
     assert not scene.has_depth and scene.points is None
-    # transform_matrix is camera-to-world OpenGL: the centre is its last column.
+    # transform_matrix is camera-to-world OpenGL: the center is its last column.
     frame = json.loads((fox_dir / "transforms.json").read_text())["frames"][0]
     i = scene.index(frame["file_path"])
     assert np.allclose(scene.centers[i], np.array(frame["transform_matrix"])[:3, 3])
@@ -98,7 +98,7 @@ def test_stairs_sevenscenes(stairs_dir: Path) -> None:
     _assert_rigid(scene.w2c)
     c = scene.cameras[0]
     assert (c.fx, c.fy, c.cx, c.cy, c.width, c.height) == (525, 525, 320, 240, 640, 480)
-    # pose.txt is camera-to-world: its last column is the centre.
+    # pose.txt is camera-to-world: its last column is the center.
     p = np.loadtxt(stairs_dir / "seq-01" / "frame-000000.pose.txt")
     i = scene.index("seq-01/frame-000000.color.jpg")
     assert np.allclose(scene.centers[i], p[:3, 3])
@@ -171,7 +171,7 @@ def test_cambridge_original(tmp_path: Path) -> None:
     assert [len(scene.split(s)) for s in ("mapping", "query")] == [2, 1]
     for name, c, q in rows:
         i = scene.index(name)
-        assert np.allclose(scene.centers[i], c)  # X Y Z is the camera centre
+        assert np.allclose(scene.centers[i], c)  # X Y Z is the camera center
         assert np.allclose(scene.w2c[i, :3, :3], quat_wxyz_to_matrix(q))  # WPQR is w2c
     cam = scene.cameras[0]
     assert (cam.fx, cam.cx, cam.cy, cam.width, cam.height) == (50.0, 32, 18, 64, 36)

@@ -30,7 +30,7 @@ def test_fox_points_and_cache(fox_dir: Path, tmp_path: Path) -> None:
     assert out.colors.dtype == np.uint8 and out.colors.shape == out.points.shape
     assert out.source["points_from"] == "triangulated"
     assert scene.points is None  # the input scene is left alone
-    # Points lie in front of the cameras, near the scene centre (fox is object-centric).
+    # Points lie in front of the cameras, near the scene center (fox is object-centric).
     z = (
         np.einsum("nij,pj->npi", out.w2c[subset, :3, :3], out.points)[..., 2]
         + out.w2c[subset, None, 2, 3]

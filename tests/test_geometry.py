@@ -121,10 +121,10 @@ def test_pose_errors_against_direct_computation():
     est[:, :3, :3] = delta[:3, :3] @ gt[:, :3, :3]
     est[:, :3, 3] = gt[:, :3, 3]
     assert np.allclose(rotation_error_deg(est, gt), 7.0)
-    # Same rotation, camera centre moved by 0.3 along x.
+    # Same rotation, camera center moved by 0.3 along x.
     moved = gt.copy()
-    centres = camera_center(gt) + np.array([0.3, 0.0, 0.0])
-    moved[:, :3, 3] = -np.einsum("nij,nj->ni", gt[:, :3, :3], centres)
+    centers = camera_center(gt) + np.array([0.3, 0.0, 0.0])
+    moved[:, :3, 3] = -np.einsum("nij,nj->ni", gt[:, :3, :3], centers)
     assert np.allclose(translation_error(moved, gt), 0.3)
     flip = gt.copy()
     flip[:, :3, :3] = np.diag([-1.0, -1.0, 1.0]) @ gt[:, :3, :3]

@@ -12,12 +12,12 @@ from gsffs.atomic import write_json_atomic
 from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
 
 
-def _pose(angle_deg: float, centre) -> np.ndarray:
+def _pose(angle_deg: float, center) -> np.ndarray:
     a = math.radians(angle_deg)
     rot = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
     w2c = np.eye(4)
     w2c[:3, :3] = rot
-    w2c[:3, 3] = -rot @ np.asarray(centre, float)
+    w2c[:3, 3] = -rot @ np.asarray(center, float)
     return w2c
 
 

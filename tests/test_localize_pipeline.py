@@ -22,7 +22,7 @@ from gsffs.train.trainer import Trainer
 # The scene (synthetic.PIPELINE_SCENE) has depth structure: a back wall and clumps in front
 # (layout "layers"). On the former box of confetti (2 x 1.4 x 0.6, whose visible surface is
 # nearly a plane 3 units away) a rotation and a sideways shift of the camera give almost the
-# same image: privacy refinement aligned the projected Gaussian centres to 0.3-0.4 px and still
+# same image: privacy refinement aligned the projected Gaussian centers to 0.3-0.4 px and still
 # ended 1.3-1.9 deg off (medians over the six trials), a ratio of 2.7-3.8x over four training
 # seeds. With the layers the same four seeds gave privacy 9.5-11.7x in rotation and feature
 # 28-39x (benchmarks/results/synthetic_refinement.md).

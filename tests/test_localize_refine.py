@@ -47,8 +47,8 @@ def test_photometric_refinement_reduces_pose_error(trained, optimizer, steps, lr
         gt = scene.w2c[i]
         init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=k)
         image = torch.from_numpy(scene.load_image(i))
-        centre = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
-        obj = photometric_objective(model, image, scene.cameras[i], centre)
+        center = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
+        obj = photometric_objective(model, image, scene.cameras[i], center)
         res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, bounds, optimizer=optimizer)
         r0, r1 = rotation_error_deg(init, gt), rotation_error_deg(res.w2c, gt)
         t0, t1 = translation_error(init, gt), translation_error(res.w2c, gt)
@@ -85,8 +85,8 @@ def test_leaving_the_scene_stops_the_level(trained, optimizer):
     assert res.status == "diverged: camera left the scene bounds"
     assert res.levels[0]["steps"] < 500
     # The pose returned is the best one seen inside the bounds.
-    centre = -res.w2c[:3, :3].T @ res.w2c[:3, 3]
-    assert np.all(centre >= tiny[0]) and np.all(centre <= tiny[1])
+    center = -res.w2c[:3, :3].T @ res.w2c[:3, 3]
+    assert np.all(center >= tiny[0]) and np.all(center <= tiny[1])
 
 
 @pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
@@ -97,10 +97,10 @@ def test_a_start_outside_the_bounds_is_still_refined(trained, optimizer):
     i = scene.split("query")[0]
     gt = scene.w2c[i]
     init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=0)
-    centre = camera_center(init)
-    beside = (centre + 0.1 * dist, centre + 0.2 * dist)  # a box that misses the start
+    center = camera_center(init)
+    beside = (center + 0.1 * dist, center + 0.2 * dist)  # a box that misses the start
     image = torch.from_numpy(scene.load_image(i))
-    obj = photometric_objective(model, image, scene.cameras[i], torch.as_tensor(centre).float())
+    obj = photometric_objective(model, image, scene.cameras[i], torch.as_tensor(center).float())
     steps, lr = {"adam": (150, 0.5), "lbfgs": (40, 1.0)}[optimizer]
     res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, beside, optimizer=optimizer)
     assert res.levels[0]["steps"] > 5, res.levels

@@ -31,7 +31,7 @@ def room(tmp_path_factory):
 
 
 def _project(cam: PinholeCamera, w2c: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """gsffs's own projection (OpenCV world-to-camera, COLMAP pixel centres): pixels, depths."""
+    """gsffs's own projection (OpenCV world-to-camera, COLMAP pixel centers): pixels, depths."""
     pc = xyz @ w2c[:3, :3].T + w2c[:3, 3]
     uv = pc @ cam.K.T
     return uv[:, :2] / uv[:, 2:], pc[:, 2]

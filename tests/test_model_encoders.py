@@ -120,7 +120,7 @@ def test_upsample_and_sample_features_are_pixel_aligned():
     height, width = 20, 30  # padded to 24 x 32 by the encoders, then cropped back
     up = upsample_features(feats, stride, (height, width), normalize=False)
     assert up.shape == (1, 2, height, width)
-    # Pixel column j has centre j + 0.5, i.e. cell coordinate (j + 0.5) / s - 0.5 (clamped).
+    # Pixel column j has center j + 0.5, i.e. cell coordinate (j + 0.5) / s - 0.5 (clamped).
     j = torch.arange(width, dtype=torch.float64)
     expected = ((j + 0.5) / stride - 0.5).clamp(0, w - 1)
     assert torch.allclose(up[0, 0, 5], expected)

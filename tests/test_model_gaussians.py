@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.errors import InputError
-from gsffs.model.gaussians import GaussianModel, load_checkpoint, save_checkpoint
+from gsffs.model.gaussians import GaussianModel
 from gsffs.model.sh import SH_C0, eval_sh
 
 

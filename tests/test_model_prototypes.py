@@ -64,8 +64,8 @@ def test_multilevel_solver_also_separates_shells():
 
 def test_labels_cover_k_and_are_deterministic():
     rng = np.random.default_rng(0)
-    centres = rng.normal(scale=10, size=(6, 3))
-    pts = (centres[:, None] + rng.normal(size=(6, 400, 3))).reshape(-1, 3)
+    centers = rng.normal(scale=10, size=(6, 3))
+    pts = (centers[:, None] + rng.normal(size=(6, 400, 3))).reshape(-1, 3)
     a = cluster_points(pts, 10, seed=3)
     b = cluster_points(pts, 10, seed=3)
     assert np.array_equal(a, b)
@@ -178,7 +178,7 @@ def test_relabel_assigns_nearest_old_label_and_recluster():
 
 
 def test_from_gaussians_and_checkpoint_round_trip(tmp_path):
-    from gsffs.model.gaussians import load_checkpoint, save_checkpoint
+    from gsffs.checkpoint import load_checkpoint, save_checkpoint
 
     pts, _ = _shells(1000)
     feats = torch.randn(1000, 16)

@@ -1,4 +1,4 @@
-"""Triplane feature field: kernel encoding vs a loop reference, scale awareness, centre mode,
+"""Triplane feature field: kernel encoding vs a loop reference, scale awareness, center mode,
 gradients, total variation, checkpoints, the numba backend vs the grid_sample reference
 (values, gradients, gradcheck, thread-count independence, empty input) and the 100k / R=1024
 budget."""
@@ -45,7 +45,7 @@ def _bilinear(plane: np.ndarray, u: float, v: float) -> np.ndarray:
 def _reference_kernel(field: TriplaneField, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Loop-based appendix A.3: numpy eigenvectors, 25 points, Mahalanobis kernel weights."""
     planes = field.planes.detach().numpy()
-    c = field.box_centre.numpy().astype(np.float64)
+    c = field.box_center.numpy().astype(np.float64)
     h = field.box_half_size.numpy().astype(np.float64)
     m = (mean - c) / h
     s = cov / np.outer(h, h)
@@ -83,7 +83,7 @@ def test_kernel_encoding_matches_loop_reference():
     box = SceneBox(torch.tensor([0.3, -0.2, 1.0]), torch.tensor([2.0, 1.5, 3.0]))
     field = _field(r=12, d=4, box=box)
     means, scales, quats = _random_gaussians(6, seed=1, log_scale=-1.5, spread=1.0)
-    means = means * box.half_size + box.centre  # world coordinates inside the box
+    means = means * box.half_size + box.center  # world coordinates inside the box
     scales = scales * 2.0
     covs = _cov(scales, quats)
     got_sq = field(means, (scales, quats)).detach().numpy()
@@ -119,16 +119,16 @@ def test_scale_awareness_on_checkerboard():
     texel = 2.0 / r
     ident = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
 
-    # Exact: a large Gaussian centred on a texel corner with sigma = 4 texels samples only
+    # Exact: a large Gaussian centerd on a texel corner with sigma = 4 texels samples only
     # texel corners, where bilinear = the mean of 4 texels = the pattern mean 0.
     corner = torch.full((1, 3), -1 + texel * 30, dtype=torch.float64)
     big = torch.full((1, 3), 4 * texel, dtype=torch.float64)
     assert abs(float(field(corner, (big, ident)).detach())) < 1e-9
-    # A tiny Gaussian equals the centre lookup (+-1 per plane at a texel centre).
-    centre = corner + texel / 2
+    # A tiny Gaussian equals the center lookup (+-1 per plane at a texel center).
+    center = corner + texel / 2
     tiny = torch.full((1, 3), 1e-6 * texel, dtype=torch.float64)
-    g_tiny = field(centre, (tiny, ident))
-    assert torch.allclose(g_tiny, field(centre, mode="center"), atol=1e-6)
+    g_tiny = field(center, (tiny, ident))
+    assert torch.allclose(g_tiny, field(center, mode="center"), atol=1e-6)
     assert abs(float(g_tiny.detach())) == pytest.approx(3.0, abs=1e-4)
 
     # Statistically, at random places: large Gaussians read the local average.
@@ -147,7 +147,7 @@ def test_center_mode_is_plain_bilinear_lookup_and_border_clamps():
     field = _field(r=9, d=3, box=box)
     gen = torch.Generator().manual_seed(5)
     pts = (torch.rand(20, 3, generator=gen) * 2.6 - 1.3).double()  # some outside the box
-    world = pts * box.half_size + box.centre
+    world = pts * box.half_size + box.center
     got = field(world, mode="center").detach().numpy()
     assert torch.allclose(field.query_points(world), torch.from_numpy(got))
     planes = field.planes.detach().numpy()
@@ -156,8 +156,8 @@ def test_center_mode_is_plain_bilinear_lookup_and_border_clamps():
         ref = sum(_bilinear(planes[k], p[i], p[j]) for k, (i, j) in enumerate(PLANE_AXES))
         np.testing.assert_allclose(got[n], ref, atol=1e-10)
     # Outside the box = clamped onto the border.
-    far = torch.tensor([[9.0, 9.0, 9.0]], dtype=torch.float64) * box.half_size + box.centre
-    edge = box.half_size[None] * torch.ones(1, 3, dtype=torch.float64) + box.centre
+    far = torch.tensor([[9.0, 9.0, 9.0]], dtype=torch.float64) * box.half_size + box.center
+    edge = box.half_size[None] * torch.ones(1, 3, dtype=torch.float64) + box.center
     assert torch.allclose(field.query_points(far), field.query_points(edge))
 
 
@@ -227,7 +227,7 @@ def test_scene_box_is_robust_and_round_trips():
     pts = torch.rand(10000, 3, generator=gen) * torch.tensor([4.0, 2.0, 0.0]) + 1.0
     pts[:5] = 1e6  # floaters must not stretch the box
     box = SceneBox.from_points(pts)
-    assert torch.allclose(box.centre, torch.tensor([3.0, 2.0, 1.0]).double(), atol=0.05)
+    assert torch.allclose(box.center, torch.tensor([3.0, 2.0, 1.0]).double(), atol=0.05)
     assert box.half_size[0] == pytest.approx(2.0 * 0.98 * 1.1, rel=0.02)
     assert box.half_size[2] == pytest.approx(0.05 * box.half_size[0])  # flat axis floored
     assert SceneBox.from_dict(box.to_dict()).half_size.tolist() == box.half_size.tolist()
@@ -240,7 +240,7 @@ def test_scene_box_is_robust_and_round_trips():
 
 
 def test_checkpoint_round_trip_and_gaussian_model_input(tmp_path):
-    from gsffs.model.gaussians import load_checkpoint, save_checkpoint
+    from gsffs.checkpoint import load_checkpoint, save_checkpoint
 
     gen = torch.Generator().manual_seed(0)
     pts = torch.randn(200, 3, generator=gen)
@@ -293,7 +293,7 @@ def test_chunking_does_not_change_results():
 
 def _mixed_gaussians(field: TriplaneField, n: int, seed: int):
     """Random Gaussians in world coordinates: most inside the box, some far outside (border
-    clamp), some tiny ones centred on texel corners (samples exactly on texel edges)."""
+    clamp), some tiny ones centerd on texel corners (samples exactly on texel edges)."""
     means, scales, quats = _random_gaussians(n, seed=seed, log_scale=-2.5, spread=1.0)
     means[: n // 5] *= 1.6  # ~half of these leave the box on some axis
     r = field.resolution
@@ -301,7 +301,7 @@ def _mixed_gaussians(field: TriplaneField, n: int, seed: int):
     means[-(n // 5) :] = corners.double() * (2.0 / r) - 1.0  # texel corners (exact, R = 2^k)
     scales[-(n // 5) :] = 1e-9
     box = field.box
-    means = means * box.half_size + box.centre
+    means = means * box.half_size + box.center
     return means, scales * box.half_size.min(), quats
 
 

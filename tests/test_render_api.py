@@ -20,7 +20,7 @@ from gsffs.geometry import (
 )
 from gsffs.render import PoseParameter, RenderOutput, rasterize, render_at_twist
 
-CAM = PinholeCamera(fx=90.0, fy=85.0, cx=43.7, cy=27.1, width=80, height=60)  # off centre
+CAM = PinholeCamera(fx=90.0, fy=85.0, cx=43.7, cy=27.1, width=80, height=60)  # off center
 
 
 def _pose(seed: int, dtype=torch.float64) -> torch.Tensor:
@@ -120,7 +120,7 @@ def _gradcheck_scene():
     return means, quats, scales, opac, ch
 
 
-GC_CAM = (30.0, 28.0, 17.3, 11.6, 32, 24)  # 2 x 2 tiles of 16 px, off-centre principal point
+GC_CAM = (30.0, 28.0, 17.3, 11.6, 32, 24)  # 2 x 2 tiles of 16 px, off-center principal point
 
 
 @pytest.mark.parametrize(

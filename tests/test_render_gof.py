@@ -43,7 +43,7 @@ def make_scene(n: int, n_ch: int, dtype=torch.float64, seed: int = 0):
     return means, quats, scales, opac, channels
 
 
-CAM = (52.0, 55.0, 27.3, 21.1, 64, 44)  # fx, fy, cx, cy (off-centre), width, height
+CAM = (52.0, 55.0, 27.3, 21.1, 64, 44)  # fx, fy, cx, cy (off-center), width, height
 
 
 def _bins(means, quats, scales, opac, viewmat, cam=CAM):
@@ -72,7 +72,7 @@ def test_params_reproduce_gof_definitions():
     quats, scales = quats[:40], scales[:40]
     viewmat = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.05, -0.1, 0.02], dtype=torch.float64))
     params = gof_ray_params(means, quats, scales, viewmat)
-    # GoF: view-to-Gaussian rotation Rv2g = (R_w2c R_q)^T, camera centre t2 = -Rv2g mu.
+    # GoF: view-to-Gaussian rotation Rv2g = (R_w2c R_q)^T, camera center t2 = -Rv2g mu.
     mu = means @ viewmat[:3, :3].T + viewmat[:3, 3]
     rv2g = (viewmat[:3, :3] @ quat_to_matrix(quats)).transpose(1, 2)
     t2 = -(rv2g @ mu[:, :, None])[..., 0]
@@ -326,7 +326,7 @@ def test_public_rasterize_gof_mode_matches_render_gof_and_gives_view_space_gradi
     ref = render_gof(means, quats, scales, opac, ch, w2c, *cam)
     m = means.clone().requires_grad_()
     out = rasterize(m, quats, scales, opac, ch, w2c, cam, mode="gof")
-    # rasterize takes the centre rays from the 2D means (float32 rounding of (f u + c - c) / f),
+    # rasterize takes the center rays from the 2D means (float32 rounding of (f u + c - c) / f),
     # so agreement is to float32 round-off, not bitwise.
     assert torch.allclose(out.render, ref.render, atol=1e-5)
     assert torch.allclose(out.extras["normals"], ref.normal, atol=1e-5)

@@ -69,7 +69,7 @@ def make_scene(
     """Random 2D Gaussians binned into tiles; ``special`` adds the corner cases.
 
     Corner cases: tiny (sub-pixel), huge (covering the image), zero-opacity, off-image
-    (centre outside, footprint partly inside and wholly outside) Gaussians; many overlap.
+    (center outside, footprint partly inside and wholly outside) Gaussians; many overlap.
     """
     gen = torch.Generator().manual_seed(seed)
 
@@ -85,8 +85,8 @@ def make_scene(
         scales[0:3] = 0.15 + 0.1 * rand(3, 2)  # tiny
         scales[3:5] = 0.7 * max(width, height) * (1 + rand(2, 2))  # huge
         opac[5:7] = 0.0  # zero opacity
-        means[7] = torch.tensor([-15.0, height / 2])  # centre left of the image
-        means[8] = torch.tensor([width + 8.0, height + 8.0])  # centre off a corner
+        means[7] = torch.tensor([-15.0, height / 2])  # center left of the image
+        means[8] = torch.tensor([width + 8.0, height + 8.0])  # center off a corner
         means[9] = torch.tensor([-300.0, -300.0])  # wholly outside
         opac[10:12] = 1.0  # alpha clamped at 0.99
         scales[10:12] = 6.0

@@ -12,7 +12,7 @@ from gsffs.geometry import make_transform, quat_to_matrix, so3_exp
 from gsffs.render.binning import bin_gaussians, tile_grid
 from gsffs.render.projection import EPS2D, apply_3d_filter, project_gaussians
 
-FX, FY, CX, CY, W, H = 200.0, 180.0, 71.3, 52.9, 160, 120  # principal point off centre
+FX, FY, CX, CY, W, H = 200.0, 180.0, 71.3, 52.9, 160, 120  # principal point off center
 
 
 def _pose(seed: int = 0) -> torch.Tensor:
@@ -36,7 +36,7 @@ def test_sphere_projects_to_circle_and_mean_to_k_times_point():
     quats = torch.tensor([[1.0, 0, 0, 0], [0.3, 0.1, -0.5, 0.2]], dtype=torch.float64)
     scales = torch.full((2, 3), s, dtype=torch.float64)
     proj = _project(means, quats, scales, torch.ones(2, dtype=torch.float64), viewmat)
-    # Mean: K applied to the camera-frame point, with the off-centre principal point.
+    # Mean: K applied to the camera-frame point, with the off-center principal point.
     k = torch.tensor([[FX, 0, CX], [0, FY, CY], [0, 0, 1]], dtype=torch.float64)
     uvw = p_cam @ k.T
     torch.testing.assert_close(proj.means2d, uvw[:, :2] / uvw[:, 2:], rtol=0, atol=1e-9)
@@ -95,7 +95,7 @@ def test_culling():
         [0.0, 0.0, 2e10],  # beyond far
         [50.0, 0.0, 2.0],  # far off-image to the right
         [0.0, -30.0, 2.0],  # far off-image above
-        [-0.75, 0.0, 2.0],  # centre off-image on the left, 3-sigma disc reaches in
+        [-0.75, 0.0, 2.0],  # center off-image on the left, 3-sigma disc reaches in
     ]
     means = torch.tensor(p, dtype=torch.float64)
     n = len(p)

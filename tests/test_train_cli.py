@@ -12,8 +12,8 @@ import time
 import pytest
 from synthetic import make_scene
 
+from gsffs.checkpoint import load_checkpoint
 from gsffs.cli import main
-from gsffs.model.gaussians import load_checkpoint
 
 SETTINGS = [
     "geometry.iterations=80",

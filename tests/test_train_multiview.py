@@ -35,7 +35,7 @@ W2C_B = _pose([0.02, -0.08, 0.03], [-0.5, 0.1, 0.05])
 
 
 def _rays_world(cam: PinholeCamera, w2c: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Camera centre and world ray directions with camera z = 1 for [M, 2] pixels."""
+    """Camera center and world ray directions with camera z = 1 for [M, 2] pixels."""
     d_cam = np.stack(
         [(px[:, 0] - cam.cx) / cam.fx, (px[:, 1] - cam.cy) / cam.fy, np.ones(len(px))], -1
     )
@@ -44,19 +44,19 @@ def _rays_world(cam: PinholeCamera, w2c: np.ndarray, px: np.ndarray) -> tuple[np
 
 
 def _plane_depth(cam: PinholeCamera, w2c: np.ndarray) -> np.ndarray:
-    """Analytic camera-z depth of the plane at every pixel centre."""
+    """Analytic camera-z depth of the plane at every pixel center."""
     ys, xs = np.mgrid[0 : cam.height, 0 : cam.width] + 0.5
     px = np.stack([xs.ravel(), ys.ravel()], -1)
-    centre, d = _rays_world(cam, w2c, px)
-    s = (PLANE_C - PLANE_N @ centre) / (d @ PLANE_N)
+    center, d = _rays_world(cam, w2c, px)
+    s = (PLANE_C - PLANE_N @ center) / (d @ PLANE_N)
     return s.reshape(cam.height, cam.width)
 
 
 def _analytic_map(px_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where the plane point seen at pixel u of A appears in B (pixels, camera-B z)."""
-    centre, d = _rays_world(CAM, W2C_A, px_a)
-    s = (PLANE_C - PLANE_N @ centre) / (d @ PLANE_N)
-    xw = centre + s[:, None] * d
+    center, d = _rays_world(CAM, W2C_A, px_a)
+    s = (PLANE_C - PLANE_N @ center) / (d @ PLANE_N)
+    xw = center + s[:, None] * d
     xb = xw @ W2C_B[:3, :3].T + W2C_B[:3, 3]
     return np.stack(
         [CAM.fx * xb[:, 0] / xb[:, 2] + CAM.cx, CAM.fy * xb[:, 1] / xb[:, 2] + CAM.cy], -1
@@ -89,8 +89,8 @@ def test_the_occluder_is_physically_consistent():
     # The occluder's points lie outside A's view, so A's depth map rightly does not show it.
     ys, xs = np.mgrid[OCC_ROWS, OCC_COLS] + 0.5
     px = np.stack([xs.ravel(), ys.ravel()], -1)
-    centre, d = _rays_world(CAM, W2C_B, px)
-    pts = centre + OCC_Z * d
+    center, d = _rays_world(CAM, W2C_B, px)
+    pts = center + OCC_Z * d
     uvz = pts @ W2C_A[:3, :3].T + W2C_A[:3, 3]
     u = CAM.fx * uvz[:, 0] / uvz[:, 2] + CAM.cx
     assert ((u < 0) | (u >= CAM.width) | (uvz[:, 2] <= 0)).all()
@@ -151,7 +151,7 @@ def test_invalid_depths_are_rejected():
     )  # fmt: skip
     v_true, _ = _analytic_map(px_all)
     assert valid.any()
-    # A v needs four valid taps: no accepted v reads the zero rows (centres from 40.5 down).
+    # A v needs four valid taps: no accepted v reads the zero rows (centers from 40.5 down).
     assert (pb[:, 1] < 40.5).all()
     assert not valid.numpy()[v_true[:, 1] > 40.5].any()
 
@@ -160,7 +160,7 @@ def test_sample_pixels():
     g = torch.Generator().manual_seed(0)
     px = sample_pixels(30, 40, 100, g)
     assert px.shape == (100, 2) and px.dtype == torch.float32
-    assert torch.equal(px - px.floor(), torch.full_like(px, 0.5))  # pixel centres
+    assert torch.equal(px - px.floor(), torch.full_like(px, 0.5))  # pixel centers
     idx = px.long()
     assert idx[:, 0].max() < 40 and idx[:, 1].max() < 30 and idx.min() >= 0
     assert len({(int(x), int(y)) for x, y in idx}) == 100  # distinct

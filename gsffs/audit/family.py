@@ -13,12 +13,12 @@ import dataclasses
 from pathlib import Path
 
 from gsffs.audit.config import FamilyConfig
+from gsffs.checkpoint import read_checkpoint_meta
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.data.synthetic_room import RoomConfig, generate_room
 from gsffs.demo import FULL, QUICK, DemoPlan
 from gsffs.errors import InputError
-from gsffs.model.gaussians import read_checkpoint_meta
 from gsffs.train.config import scaled_profile
 from gsffs.train.trainer import Trainer
 

@@ -174,7 +174,7 @@ def split_views(
     centers: np.ndarray, indices: list[int], gap: float = 0.1
 ) -> tuple[list[int], list[int], dict]:
     """Two disjoint parts of one scene by camera position: the views on either side of the
-    median along the camera centres' main axis (PCA). Views within ``gap / 2`` of the range of
+    median along the camera centers' main axis (PCA). Views within ``gap / 2`` of the range of
     that axis from the median are dropped, so the parts do not meet where the trajectory
     crosses the cut (a loop crosses it twice). Returns (train, eval, a description)."""
     if len(indices) < 2:
@@ -195,7 +195,7 @@ def split_views(
         train = sorted(indices[j] for j in order[:half])
         evalv = sorted(indices[j] for j in order[half:])
     info = {
-        "method": "camera centres on either side of the median along their main (PCA) axis",
+        "method": "camera centers on either side of the median along their main (PCA) axis",
         "axis": axis.tolist(),
         "gap_fraction": gap,
         "num_train_views": len(train),

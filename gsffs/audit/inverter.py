@@ -22,8 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.errors import InputError
-from gsffs.model.gaussians import load_checkpoint, save_checkpoint
 from gsffs.train.losses import ssim
 
 KIND = "gsffs.inverter"

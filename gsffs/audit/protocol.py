@@ -44,6 +44,7 @@ from gsffs.data import Scene, load_scene
 from gsffs.errors import InputError
 from gsffs.localize.private_scene import PrivateScene, export_private
 from gsffs.model.scene_file import SceneModel, load_scene_model, resolve_model_path
+from gsffs.threads import set_threads
 from gsffs.train.losses import psnr, ssim
 
 LPIPS_NOTE = (
@@ -154,10 +155,7 @@ def run_audit(
     t_start = time.perf_counter()
     kinds = check_kinds(list(cfg.kinds))
     if cfg.n_threads > 0:
-        import numba
-
-        torch.set_num_threads(cfg.n_threads)
-        numba.set_num_threads(min(cfg.n_threads, numba.config.NUMBA_NUM_THREADS))
+        set_threads(cfg.n_threads)
     n_threads = cfg.n_threads or None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

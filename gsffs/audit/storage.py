@@ -12,10 +12,10 @@ from pathlib import Path
 
 import torch
 
+from gsffs.checkpoint import load_checkpoint
 from gsffs.errors import InputError
 from gsffs.localize.private_scene import GEOMETRY_KEYS, KIND, META_KEYS, allowed_tensor
 from gsffs.model.encoders import FeatureEncoders
-from gsffs.model.gaussians import load_checkpoint
 
 
 def _nbytes(t: torch.Tensor) -> int:

@@ -1,12 +1,12 @@
 """Cambridge Landmarks in its original form: ``dataset_train.txt`` / ``dataset_test.txt``.
 
-Each file has 3 header lines, then ``seq/frameXXXXX.png X Y Z W P Q R``: the camera centre
+Each file has 3 header lines, then ``seq/frameXXXXX.png X Y Z W P Q R``: the camera center
 (X, Y, Z) and the world-to-camera rotation as a quaternion (W, P, Q, R) = (w, x, y, z).
 train -> mapping, test -> query.
 
 The files carry no intrinsics. They come from ``focal=`` (pixels, for the images as stored) or
 from ``reconstruction.nvm`` beside them (VisualSfM: per-image focal, principal point at the
-image centre; its one radial coefficient is ignored, so the images are taken as pinhole).
+image center; its one radial coefficient is ignored, so the images are taken as pinhole).
 Without either this is an error. The hloc form of Cambridge (a COLMAP model with real
 intrinsics plus ``list_db.txt`` / ``list_query.txt``) is read by the COLMAP reader instead.
 """
@@ -123,5 +123,5 @@ def read_cambridge(
             "intrinsics_from": "focal option" if focal is not None else str(nvm),
         },
         downscale=downscale,
-        notes=["principal point at the image centre; no distortion (not in the files)"],
+        notes=["principal point at the image center; no distortion (not in the files)"],
     )

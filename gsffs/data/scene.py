@@ -1,7 +1,7 @@
 """The one scene type every reader returns.
 
-Conventions (METHOD_NOTES 4): poses are world-to-camera 4x4 float64 with OpenCV axes, as
-COLMAP; intrinsics are pinhole at the *working* resolution with COLMAP's pixel-centre
+Conventions (docs/method.md §4): poses are world-to-camera 4x4 float64 with OpenCV axes, as
+COLMAP; intrinsics are pinhole at the *working* resolution with COLMAP's pixel-center
 convention; images with a real lens distortion are undistorted to that pinhole on load.
 Images, depths and masks are read lazily; readers only check that files exist and that their
 header sizes agree with the intrinsics.
@@ -77,7 +77,7 @@ class Scene:
 
     @property
     def centers(self) -> np.ndarray:
-        """[N, 3] camera centres in world coordinates."""
+        """[N, 3] camera centers in world coordinates."""
         return camera_center(self.w2c)
 
     @property
@@ -139,7 +139,7 @@ class Scene:
         key = (cam, tuple(float(d) for d in dist))
         maps = self._undistort_maps.get(key)
         if maps is None:
-            # OpenCV puts pixel centres at integers, COLMAP at +0.5: shift the principal point.
+            # OpenCV puts pixel centers at integers, COLMAP at +0.5: shift the principal point.
             k = cam.K.copy()
             k[0, 2] -= 0.5
             k[1, 2] -= 0.5
@@ -194,32 +194,32 @@ class Scene:
     def scale_facts(self) -> dict:
         """Robust size of the scene in its own units.
 
-        bbox: 1st/99th percentiles of the SfM points, or of the camera centres when there are
-        no points. centre: median of the points, or else the point nearest to all optical axes
-        (object-centric captures), or else the median camera centre. median_camera_distance:
-        median distance of the camera centres to that centre; translation errors on non-metric
+        bbox: 1st/99th percentiles of the SfM points, or of the camera centers when there are
+        no points. center: median of the points, or else the point nearest to all optical axes
+        (object-centric captures), or else the median camera center. median_camera_distance:
+        median distance of the camera centers to that center; translation errors on non-metric
         scenes are reported relative to it.
         """
         centers = self.centers
         if self.points is not None and len(self.points) > 0:
             lo, hi = np.percentile(self.points, _BOX_PERCENTILES, axis=0)
-            centre, centre_from = np.median(self.points, axis=0), "points (median)"
+            center, center_from = np.median(self.points, axis=0), "points (median)"
             box_from = "points"
         else:
             lo, hi = np.percentile(centers, _BOX_PERCENTILES, axis=0)
-            box_from = "camera centres"
-            centre = _axes_convergence(self.w2c)
-            centre_from = "optical axes convergence"
-            if centre is None:
-                centre, centre_from = np.median(centers, axis=0), "camera centres (median)"
-        dists = np.linalg.norm(centers - centre, axis=1)
+            box_from = "camera centers"
+            center = _axes_convergence(self.w2c)
+            center_from = "optical axes convergence"
+            if center is None:
+                center, center_from = np.median(centers, axis=0), "camera centers (median)"
+        dists = np.linalg.norm(centers - center, axis=1)
         return {
             "bbox_min": lo.tolist(),
             "bbox_max": hi.tolist(),
             "bbox_extent": (hi - lo).tolist(),
             "bbox_from": box_from,
-            "centre": centre.tolist(),
-            "centre_from": centre_from,
+            "center": center.tolist(),
+            "center_from": center_from,
             "median_camera_distance": float(np.median(dists)),
         }
 

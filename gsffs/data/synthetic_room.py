@@ -172,16 +172,16 @@ def _intersect_box(origins, dirs, lo, hi, surface_id, hit: Hit) -> None:
     if not ok.any():
         return
     pts = origins[ok] + tmin[ok, None] * dirs[ok]
-    centre, half = (lo + hi) / 2, (hi - lo) / 2
-    rel = (pts - centre) / half
+    center, half = (lo + hi) / 2, (hi - lo) / 2
+    rel = (pts - center) / half
     axis = np.argmax(np.abs(rel), 1)
     n = np.zeros_like(pts)
     n[np.arange(len(pts)), axis] = np.sign(rel[np.arange(len(pts)), axis])
     hit.t[ok], hit.normal[ok], hit.surface[ok] = tmin[ok], n, surface_id
 
 
-def _intersect_sphere(origins, dirs, centre, radius, surface_id, hit: Hit) -> None:
-    oc = origins - centre
+def _intersect_sphere(origins, dirs, center, radius, surface_id, hit: Hit) -> None:
+    oc = origins - center
     b = (oc * dirs).sum(1)
     c = (oc * oc).sum(1) - radius * radius
     disc = b * b - c
@@ -191,7 +191,7 @@ def _intersect_sphere(origins, dirs, centre, radius, surface_id, hit: Hit) -> No
     if not ok.any():
         return
     pts = origins[ok] + t[ok, None] * dirs[ok]
-    hit.t[ok], hit.normal[ok], hit.surface[ok] = t[ok], (pts - centre) / radius, surface_id
+    hit.t[ok], hit.normal[ok], hit.surface[ok] = t[ok], (pts - center) / radius, surface_id
 
 
 BOXES = [  # (lo, hi, surface id): a table top and legs, two crates, a shelf
@@ -204,7 +204,7 @@ BOXES = [  # (lo, hi, surface id): a table top and legs, two crates, a shelf
     (np.array([1.1, -2.3, 0.0]), np.array([1.8, -1.7, 0.9]), 9),
     (np.array([1.6, 0.5, 0.9]), np.array([2.0, 2.0, 0.95]), 7),
 ]
-SPHERES = [  # (centre, radius, surface id)
+SPHERES = [  # (center, radius, surface id)
     (np.array([0.15, 0.05, 0.93]), 0.15, 10),
     (np.array([-0.3, -0.15, 0.86]), 0.08, 11),
     (np.array([1.4, 1.2, 0.3]), 0.3, 11),
@@ -266,8 +266,8 @@ def render_view(
     hit = _intersect_room(origins, dirs)
     for lo, hi, sid in BOXES:
         _intersect_box(origins, dirs, lo, hi, sid, hit)
-    for centre, radius, sid in SPHERES:
-        _intersect_sphere(origins, dirs, centre, radius, sid, hit)
+    for center, radius, sid in SPHERES:
+        _intersect_sphere(origins, dirs, center, radius, sid, hit)
     pts = origins + hit.t[:, None] * dirs
     rgb = _shade(pts, hit, Noise(seed), seed)
     depth = hit.t / norm[:, 0]  # distance along the ray -> camera z
@@ -279,18 +279,18 @@ def trajectory(n_views: int) -> list[np.ndarray]:
     poses = []
     for k in range(n_views):
         t = 2 * math.pi * k / n_views
-        centre = np.array([1.25 * math.cos(t), 1.6 * math.sin(t), 1.45 + 0.12 * math.sin(3 * t)])
+        center = np.array([1.25 * math.cos(t), 1.6 * math.sin(t), 1.45 + 0.12 * math.sin(3 * t)])
         target = np.array(
             [0.6 * math.cos(t + math.pi + 0.6), 0.8 * math.sin(t + math.pi + 0.6), 0.75]
         )
-        z = target - centre
+        z = target - center
         z /= np.linalg.norm(z)
         x = np.cross(z, np.array([0.0, 0.0, 1.0]))
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         rot = np.stack([x, y, z])
         w2c = np.eye(4)
-        w2c[:3, :3], w2c[:3, 3] = rot, -rot @ centre
+        w2c[:3, :3], w2c[:3, 3] = rot, -rot @ center
         poses.append(w2c)
     return poses
 
@@ -305,7 +305,7 @@ def generate_room(
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
     f = cfg.width / (2 * math.tan(math.radians(cfg.fov_deg) / 2))
-    cx, cy = cfg.width / 2 + 0.5, cfg.height / 2 - 0.5  # a principal point off the centre
+    cx, cy = cfg.width / 2 + 0.5, cfg.height / 2 - 0.5  # a principal point off the center
     frames, mapping, query = [], [], []
     poses = trajectory(cfg.n_views)
     for k, w2c in enumerate(poses):

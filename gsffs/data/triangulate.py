@@ -1,7 +1,7 @@
 """SfM points for scenes that come without any, from the mapping images and their known poses.
 
 SIFT (OpenCV, RootSIFT descriptors) at a working resolution -> mutual ratio-test matching among
-the k nearest views (camera centre distance, optical axes within 60 degrees) -> epipolar check
+the k nearest views (camera center distance, optical axes within 60 degrees) -> epipolar check
 with the known poses -> multi-view tracks (connected components, tracks seeing one image twice
 are dropped) -> DLT + Gauss-Newton refinement with the poses fixed -> reprojection-error,
 cheirality and triangulation-angle filtering. Cached as ``sfm_points.npz`` in a cache folder,
@@ -54,7 +54,7 @@ class SfmOptions:
 
 @dataclass
 class Features:
-    xy: np.ndarray  # [K, 2] pixels, COLMAP convention (pixel centres at +0.5)
+    xy: np.ndarray  # [K, 2] pixels, COLMAP convention (pixel centers at +0.5)
     desc: np.ndarray  # [K, 128] float32 RootSIFT
     rgb: np.ndarray  # [K, 3] uint8 colour under each keypoint
     camera: PinholeCamera

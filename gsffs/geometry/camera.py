@@ -1,4 +1,4 @@
-"""Pinhole intrinsics. Pixel convention as COLMAP: the centre of the top-left pixel is (0.5, 0.5),
+"""Pinhole intrinsics. Pixel convention as COLMAP: the center of the top-left pixel is (0.5, 0.5),
 so resizing an image by (sx, sy) scales fx, cx by sx and fy, cy by sy exactly."""
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ def c2w_opencv_to_w2c_opencv(c2w: np.ndarray) -> np.ndarray:
 
 
 def camera_center(w2c: np.ndarray) -> np.ndarray:
-    """Camera centre in world coordinates, -R^T t, for [..., 4, 4] poses."""
+    """Camera center in world coordinates, -R^T t, for [..., 4, 4] poses."""
     w2c = np.asarray(w2c, dtype=np.float64)
     rot, t = w2c[..., :3, :3], w2c[..., :3, 3]
     return -np.einsum("...ji,...j->...i", rot, t)

@@ -1,6 +1,6 @@
-"""Pose errors as hloc / pixloc report them (METHOD_NOTES 4).
+"""Pose errors as hloc / pixloc report them (docs/method.md §4).
 
-translation error = distance between camera centres (in the scene's units);
+translation error = distance between camera centers (in the scene's units);
 rotation error = arccos((trace(R_gt^T R) - 1) / 2) in degrees.
 """
 
@@ -12,7 +12,7 @@ from gsffs.geometry.conventions import camera_center
 
 
 def translation_error(w2c_est: np.ndarray, w2c_gt: np.ndarray) -> np.ndarray:
-    """Camera-centre distance for [..., 4, 4] world-to-camera poses."""
+    """Camera-center distance for [..., 4, 4] world-to-camera poses."""
     return np.linalg.norm(camera_center(w2c_est) - camera_center(w2c_gt), axis=-1)
 
 

@@ -1,6 +1,6 @@
-"""Pose evaluation as hloc / pixloc report it (METHOD_NOTES 4).
+"""Pose evaluation as hloc / pixloc report it (docs/method.md §4).
 
-Per query: translation error = distance between camera centres (scene units; cm where the
+Per query: translation error = distance between camera centers (scene units; cm where the
 scene is metric; and relative to the median camera-to-scene distance), rotation error =
 arccos((trace(R_gt^T R) - 1) / 2) in degrees. A query without an estimate counts as
 infinitely wrong: it fails every threshold and is +inf in the medians.

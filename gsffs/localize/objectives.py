@@ -35,7 +35,7 @@ def photometric_objective(
     """The "Vanilla-GS" baseline: mean squared RGB difference to the query image [H, W, 3].
 
     Colours are evaluated once, from the SH seen at ``colors_from`` (the initial camera
-    centre): the view dependence barely changes over a refinement.
+    center): the view dependence barely changes over a refinement.
     """
     g = model.gaussians
     with torch.no_grad():

@@ -1,6 +1,6 @@
 """Localizing query images in a trained scene: retrieval, then refinement (coarse, then fine).
 
-Modes (paper sec. 3.3 and 4; METHOD_NOTES 1):
+Modes (paper sec. 3.3 and 4; docs/method.md §1):
 * ``feature``: align the query's encoder features with rendered features;
 * ``privacy``: align the query's label map (segmentation head argmax) with rendered one-hot
   labels of the private scene (a full model is converted in memory first);
@@ -30,6 +30,7 @@ from gsffs.localize.refine import (
 )
 from gsffs.localize.retrieval import gem_pool, thumbnail_descriptor, top_k
 from gsffs.model.scene_file import SceneModel
+from gsffs.threads import set_threads
 
 MODES = ("feature", "privacy", "photometric")
 
@@ -152,9 +153,9 @@ class Localizer:
         cfg, pre, cam = self.cfg, self._per_gaussian, self.scene.cameras[i]
         img_t = torch.from_numpy(image)
         if self.mode == "photometric":
-            centre = torch.as_tensor(-init_w2c[:3, :3].T @ init_w2c[:3, 3], dtype=torch.float32)
+            center = torch.as_tensor(-init_w2c[:3, :3].T @ init_w2c[:3, 3], dtype=torch.float32)
             obj = photometric_objective(
-                self.model, img_t, cam, centre, cfg.min_alpha, n_threads=self.n_threads
+                self.model, img_t, cam, center, cfg.min_alpha, n_threads=self.n_threads
             )
             return [Level("rgb", obj, cfg.photometric_steps, cfg.photometric_lr)]
         with torch.no_grad():
@@ -249,7 +250,7 @@ def initial_poses(
 
 def resolve_model(path: str | Path) -> SceneModel | PrivateScene:
     """A run folder or scene file -> SceneModel; a private scene file -> PrivateScene."""
-    from gsffs.model.gaussians import read_checkpoint_meta
+    from gsffs.checkpoint import read_checkpoint_meta
     from gsffs.model.scene_file import load_scene_model, resolve_model_path
 
     file = resolve_model_path(path)
@@ -272,12 +273,10 @@ def _worker_init(
     cfg: LocalizeConfig,
     threads: int,
 ) -> None:
-    import numba
 
     from gsffs.data import load_scene
 
-    torch.set_num_threads(threads)
-    numba.set_num_threads(threads)
+    set_threads(threads)
     scene = load_scene(data, format=fmt, downscale=downscale)
     _WORKER["localizer"] = Localizer(resolve_model(model_path), scene, mode, cfg, n_threads=threads)
 

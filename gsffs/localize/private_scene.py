@@ -1,7 +1,7 @@
 """The privacy-preserving scene (paper sec. 4, "GSFFs-PR Privacy").
 
 After training, everything that carries appearance is dropped: SH colours, the triplane
-feature field, the prototypes and the per-Gaussian features. What remains is geometry (centres,
+feature field, the prototypes and the per-Gaussian features. What remains is geometry (centers,
 scales, rotations, opacities, with the 3D filter folded into scales and opacities so no
 camera-derived quantity is stored) and ONE integer label per Gaussian per level, the hard
 argmax of its soft assignment to the prototypes, plus the weights of the 2D encoders and
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import torch
 
+from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.encoders import FeatureEncoders
-from gsffs.model.gaussians import load_checkpoint, save_checkpoint
 from gsffs.model.scene_file import SceneModel
 from gsffs.render import RenderOutput, apply_3d_filter, rasterize
 

@@ -1,7 +1,7 @@
 """Pose refinement on SE(3) through the differentiable rasterizer (paper sec. 3.3 / 4).
 
 The pose is a world-to-camera T updated by left multiplication, T <- exp(xi) T with
-xi = (rho, theta) (METHOD_NOTES 4, MonoGS / pixloc). Levels run in order (coarse, then fine),
+xi = (rho, theta) (docs/method.md §4, MonoGS / pixloc). Levels run in order (coarse, then fine),
 each with its own objective, step count and learning rate. Two optimisers: Adam as in the
 paper (xi folded into T and reset to zero after every step), and L-BFGS with a line search
 (xi relative to the level's start), the cpu profile's choice: it needs ~2.6x fewer renders.
@@ -10,7 +10,7 @@ Step size. The paper's learning rates (coarse/fine 0.2/0.1 on 7-Scenes, 0.5/0.2 
 Cambridge) cannot be plain Adam rates on radians (0.2 rad = 11 degrees per step). We optimise
 a scaled twist xi = STEP_UNIT * (p_rho * scene_distance, p_theta): one unit of the parameter
 is 0.01 rad of rotation and 1% of the median camera-to-scene distance of translation, so one
-learning rate fits both (METHOD_NOTES 3: translation gradients are 10-50x smaller than
+learning rate fits both (docs/method.md §3: translation gradients are 10-50x smaller than
 rotation ones otherwise) and the paper's values mean ~0.1 degree steps.
 
 Robustness: a NaN loss or a camera leaving the scene's bounds ends the level ("diverged"),
@@ -229,9 +229,9 @@ def _orthonormalise(pose: torch.Tensor) -> torch.Tensor:
 
 
 def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:
-    centre = camera_center(w2c.detach().double().numpy())
+    center = camera_center(w2c.detach().double().numpy())
     lo, hi = bounds
-    return bool(np.all(centre >= lo) and np.all(centre <= hi))
+    return bool(np.all(center >= lo) and np.all(center <= hi))
 
 
 # A start outside the bounds grows them to a box this many scene distances around it.
@@ -241,13 +241,13 @@ START_MARGIN = 0.25
 def _grown_to(
     bounds: tuple[np.ndarray, np.ndarray], w2c: torch.Tensor, margin: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    centre = camera_center(w2c.detach().double().numpy())
-    return np.minimum(bounds[0], centre - margin), np.maximum(bounds[1], centre + margin)
+    center = camera_center(w2c.detach().double().numpy())
+    return np.minimum(bounds[0], center - margin), np.maximum(bounds[1], center + margin)
 
 
-def scene_bounds(centres: np.ndarray, margin: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def scene_bounds(centers: np.ndarray, margin: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """A box around the mapping cameras, grown by ``margin`` of its size on every side."""
-    lo, hi = centres.min(0), centres.max(0)
+    lo, hi = centers.min(0), centers.max(0)
     pad = margin * np.maximum(hi - lo, 1e-6 + 0.1 * np.linalg.norm(hi - lo))
     return lo - pad, hi + pad
 

@@ -11,7 +11,7 @@ the matched mapping keypoints' points, then LO-RANSAC PnP with non-linear refine
 (``pycolmap.estimate_and_refine_absolute_pose``, pinhole camera). When that fails (too few
 inliers) the query gets the pose of its top retrieved image and status "failed", as hloc does.
 
-Conventions: gsffs and COLMAP agree (world-to-camera, OpenCV axes, pixel centres at +0.5), so
+Conventions: gsffs and COLMAP agree (world-to-camera, OpenCV axes, pixel centers at +0.5), so
 pycolmap's ``cam_from_world`` is taken as it is, through its 3x4 matrix (never through its
 quaternion, which pycolmap stores x, y, z, w).
 """
@@ -178,7 +178,7 @@ def absolute_pose(
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """(world-to-camera 4x4 or None, inlier mask) by LO-RANSAC PnP + refinement (pycolmap).
 
-    ``camera`` is a gsffs ``PinholeCamera`` of the image ``xy`` (pixels, centres at +0.5) lie in.
+    ``camera`` is a gsffs ``PinholeCamera`` of the image ``xy`` (pixels, centers at +0.5) lie in.
     """
     import pycolmap
 

@@ -203,7 +203,7 @@ def plane_orders(uv, bits, resolution, n_bands):
     A 3D order of the Gaussians only keeps the three projections partly local (items with
     the same (x, y) but different z lie far apart in it); one 2D order per plane keeps each
     plane's reads and writes local. Counting sort over 4^bits cells (stable: within a cell
-    the input order), positions clamped onto the plane, NaN to the centre cell.
+    the input order), positions clamped onto the plane, NaN to the center cell.
     """
     n = uv.shape[0]
     n_k = uv.shape[2]

@@ -143,14 +143,14 @@ def densify_and_prune(
         new: dict[str, list[torch.Tensor]] = {k: [] for k in PARAM_NAMES}
         for name in PARAM_NAMES:
             new[name].append(getattr(model, name)[clone])
-        # Split: sample new centres inside the Gaussian, shrink scales by 0.8 * count.
+        # Split: sample new centers inside the Gaussian, shrink scales by 0.8 * count.
         k = cfg.split_count
         if split.any():
             scales = model.scales[split].repeat(k, 1)
             rot = quat_to_matrix(model.quats[split]).repeat(k, 1, 1)
             offsets = torch.randn(scales.shape, generator=generator) * scales
-            centres = model.means[split].repeat(k, 1) + (rot @ offsets[..., None])[..., 0]
-            new["means"].append(centres)
+            centers = model.means[split].repeat(k, 1) + (rot @ offsets[..., None])[..., 0]
+            new["means"].append(centers)
             new["log_scales"].append(torch.log(scales / (0.8 * k)))
             for name in ("quats", "opacity_logits", "sh_dc", "sh_rest"):
                 new[name].append(

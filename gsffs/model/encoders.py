@@ -10,7 +10,7 @@ Backbones: ``ConvBackbone`` (the offline default, trained from scratch, stride 8
 directory or the hub; frozen by default).
 
 Pixel alignment: every backbone pads the image (bottom/right, replicate) to a multiple of its
-stride, and feature cell i then covers pixels [s*i, s*(i+1)) exactly, centre s*(i+0.5) in the
+stride, and feature cell i then covers pixels [s*i, s*(i+1)) exactly, center s*(i+0.5) in the
 COLMAP pixel convention. That is the align_corners=False convention of ``F.interpolate`` and
 ``F.grid_sample``, so ``upsample_features`` / ``sample_features`` below map coarse features to
 image pixels with no half-cell shift.
@@ -79,9 +79,9 @@ def sample_features(
     features: torch.Tensor, stride: int, pixels: torch.Tensor, normalize: bool = True
 ) -> torch.Tensor:
     """Bilinear lookup of [C, h, w] (or [1, C, h, w]) features at [M, 2] pixel positions (x, y)
-    in the COLMAP convention (top-left pixel centre (0.5, 0.5)) -> [M, C].
+    in the COLMAP convention (top-left pixel center (0.5, 0.5)) -> [M, C].
 
-    Same values as ``upsample_features`` at pixel centres, without building the full map.
+    Same values as ``upsample_features`` at pixel centers, without building the full map.
     """
     if features.dim() == 3:
         features = features[None]

@@ -25,7 +25,7 @@ class FeatureConfig:
     backbone: str = "conv"  # "conv" (offline default) or "dinov2"
     dinov2_source: str = "facebook/dinov2-small"  # a local folder or a hub name
     clustering: str = "spectral"  # or "kmeans" (ablation)
-    scale_aware: bool = True  # False: "No SE" ablation (one lookup at the centre)
+    scale_aware: bool = True  # False: "No SE" ablation (one lookup at the center)
     use_ce: bool = True  # False: "No SOpt" ablation
     use_mvr: bool = True  # False: "No MVR" ablation
     tau: float = 0.05

@@ -1,4 +1,4 @@
-"""The Mip-Splatting 3D smoothing filter, computed as GoF does (METHOD_NOTES 4).
+"""The Mip-Splatting 3D smoothing filter, computed as GoF does (docs/method.md §4).
 
 For each Gaussian: z_min = the smallest depth over training cameras that see it (depth >
 0.2, projection inside -15%..115% of the image), filter = z_min / f_max * sqrt(0.2), where

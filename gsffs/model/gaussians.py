@@ -1,4 +1,4 @@
-"""The scene's 3D Gaussians: parameters, initialisation from SfM points, PLY and safetensors I/O.
+"""The scene's 3D Gaussians: parameters, initialisation from SfM points, PLY and named tensors.
 
 Parameters are stored unconstrained, as 3DGS/GoF do: log-scales, opacity logits, raw
 quaternions (w first, normalised when used) and SH coefficients (dc + rest).
@@ -6,14 +6,13 @@ quaternions (w first, normalised when used) and SH coefficients (dc + rest).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from gsffs.atomic import atomic_open, write_bytes_atomic
+from gsffs.atomic import atomic_open
 from gsffs.errors import InputError
 from gsffs.model.sh import eval_sh, num_sh_bases, rgb_to_sh_dc
 
@@ -21,7 +20,7 @@ MAX_SH_DEGREE = 3
 
 
 class GaussianModel(torch.nn.Module):
-    """N Gaussians with centre, anisotropic scale, rotation, opacity and SH colour."""
+    """N Gaussians with center, anisotropic scale, rotation, opacity and SH colour."""
 
     def __init__(
         self,
@@ -115,7 +114,7 @@ class GaussianModel(torch.nn.Module):
         return self.quats / self.quats.norm(dim=-1, keepdim=True)
 
     def colors(self, camera_center: torch.Tensor, degree: int | None = None) -> torch.Tensor:
-        """View-dependent RGB [N, 3] seen from a camera centre [3] (world)."""
+        """View-dependent RGB [N, 3] seen from a camera center [3] (world)."""
         degree = self.sh_degree if degree is None else min(degree, self.sh_degree)
         dirs = self.means - camera_center.to(self.means)
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp(min=1e-12)
@@ -202,46 +201,3 @@ class GaussianModel(torch.nn.Module):
     def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> GaussianModel:
         keys = ["means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest"]
         return cls(*(tensors[f"gaussians.{k}"] for k in keys))
-
-
-def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:
-    """Atomic safetensors checkpoint with a JSON-serialisable metadata dict."""
-    from safetensors.torch import save
-
-    blob = save(tensors, metadata={"gsffs": json.dumps(meta)})
-    write_bytes_atomic(path, blob)
-
-
-def read_checkpoint_meta(path: str | Path) -> dict:
-    """The JSON metadata of a safetensors checkpoint, reading only its header."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("checkpoint not found", path)
-    try:
-        with open(path, "rb") as f:
-            header_len = int.from_bytes(f.read(8), "little")
-            if header_len <= 0 or header_len > 100_000_000:
-                raise ValueError(f"header length {header_len}")
-            header = json.loads(f.read(header_len))
-        return json.loads(header.get("__metadata__", {}).get("gsffs", "{}"))
-    except (ValueError, json.JSONDecodeError, AttributeError) as exc:
-        raise InputError(f"not a valid safetensors file ({exc})", path) from None
-
-
-def load_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
-    """Read a safetensors checkpoint -> (tensors, metadata). Never unpickles anything."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("checkpoint not found", path)
-    data = path.read_bytes()
-    try:
-        tensors = load(data)
-        header_len = int.from_bytes(data[:8], "little")
-        header = json.loads(data[8 : 8 + header_len])
-    except (SafetensorError, ValueError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a valid safetensors file ({exc})", path) from None
-    meta = json.loads(header.get("__metadata__", {}).get("gsffs", "{}"))
-    return tensors, meta

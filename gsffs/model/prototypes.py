@@ -1,10 +1,10 @@
 """Spatial prototypes: spectral clustering of the Gaussian cloud and the prototype features.
 
-Paper 3.2: Delaunay triangulation of the Gaussian centres -> sparse graph -> eigenvectors of
+Paper 3.2: Delaunay triangulation of the Gaussian centers -> sparse graph -> eigenvectors of
 its Laplacian -> k-means into K clusters; prototype p_k = mean volumetric feature of cluster k,
 updated by EMA (alpha = 0.9995) every iteration; l_ik = softmax_k(g_i . p_k).
 
-Choices the paper leaves open (see also METHOD_NOTES 3):
+Choices the paper leaves open (see also docs/method.md §3):
 - graph: Delaunay edges (unique), weight exp(-d^2 / sigma^2), sigma = median edge length;
   symmetric normalised Laplacian; Ng-Jordan-Weiss (row-normalised) embedding of the K smallest
   eigenvectors, found by ``eigsh`` on 2I - L_sym with which='LA'.
@@ -17,7 +17,7 @@ Choices the paper leaves open (see also METHOD_NOTES 3):
   those with >= 0.1% of the points and >= 5 points) share the K clusters in proportion to
   their size (at least one each); smaller components take the label of their nearest
   point in a clustered one.
-- exact duplicate centres (3DGS clones) are clustered once and share the label: as separate
+- exact duplicate centers (3DGS clones) are clustered once and share the label: as separate
   nodes they would form zero-length cliques that look like clusters of their own.
 - large graphs (> ``max_exact_nodes``): ARPACK needs minutes on 100k nodes because the
   smallest eigenvalues are tightly clustered. We solve on a coarse graph W_c = P^T W P (P
@@ -55,7 +55,7 @@ def kmeans(
     """k-means++ seeding + Lloyd iterations on rows of x [N, F] -> labels [N] (int64).
 
     Deterministic for a seed; the best of ``n_init`` runs (lowest inertia) wins. A cluster
-    that empties is re-seeded at the point farthest from its centre.
+    that empties is re-seeded at the point farthest from its center.
     """
     x = np.asarray(x, dtype=np.float64)
     n = len(x)
@@ -68,33 +68,33 @@ def kmeans(
     best_labels, best_inertia = None, np.inf
     for _ in range(n_init):
         # k-means++ seeding.
-        centres = np.empty((k, x.shape[1]))
-        centres[0] = x[rng.integers(n)]
-        d2 = _sq_dists(x, centres[:1], xx)[:, 0]
+        centers = np.empty((k, x.shape[1]))
+        centers[0] = x[rng.integers(n)]
+        d2 = _sq_dists(x, centers[:1], xx)[:, 0]
         for c in range(1, k):
             total = d2.sum()
             idx = rng.choice(n, p=d2 / total) if total > 0 else rng.integers(n)
-            centres[c] = x[idx]
-            d2 = np.minimum(d2, _sq_dists(x, centres[c : c + 1], xx)[:, 0])
+            centers[c] = x[idx]
+            d2 = np.minimum(d2, _sq_dists(x, centers[c : c + 1], xx)[:, 0])
         prev = np.inf
         for _ in range(max_iter):
-            dist = _sq_dists(x, centres, xx)
+            dist = _sq_dists(x, centers, xx)
             labels = dist.argmin(1)
             dmin = dist[np.arange(n), labels]
             inertia = dmin.sum()
             counts = np.bincount(labels, minlength=k)
-            sums = np.zeros_like(centres)
+            sums = np.zeros_like(centers)
             np.add.at(sums, labels, x)
             empty = np.flatnonzero(counts == 0)
-            centres = sums / np.maximum(counts, 1)[:, None]
+            centers = sums / np.maximum(counts, 1)[:, None]
             for e in empty:  # re-seed far away; mark that point taken
                 far = int(dmin.argmax())
-                centres[e] = x[far]
+                centers[e] = x[far]
                 dmin[far] = 0.0
             if len(empty) == 0 and prev - inertia <= tol * max(prev, 1e-300):
                 break
             prev = inertia
-        dist = _sq_dists(x, centres, xx)
+        dist = _sq_dists(x, centers, xx)
         labels = dist.argmin(1)
         inertia = dist[np.arange(n), labels].sum()
         if inertia < best_inertia:
@@ -247,7 +247,7 @@ def cluster_points(
     tol: float = 1e-4,
     max_exact_nodes: int = 5000,
 ) -> np.ndarray:
-    """Cluster Gaussian centres [N, 3] into k groups -> labels [N] (int64 in [0, k)).
+    """Cluster Gaussian centers [N, 3] into k groups -> labels [N] (int64 in [0, k)).
 
     ``method`` "spectral" (paper: Delaunay graph + normalised Laplacian + NJW + k-means) or
     "kmeans" (ablation: k-means on the positions). Deterministic for a seed.
@@ -377,7 +377,7 @@ class Prototypes:
         seed: int = 0,
         normalize: bool = True,
     ) -> Prototypes:
-        """Cluster the centres, then prototypes from the features (algorithm 1, line 2)."""
+        """Cluster the centers, then prototypes from the features (algorithm 1, line 2)."""
         labels = cluster_points(means, k, method=method, seed=seed)
         return cls.from_clusters(features, labels, k, normalize=normalize, seed=seed)
 
@@ -424,7 +424,7 @@ class Prototypes:
         method: str = "spectral",
         seed: int = 0,
     ) -> torch.Tensor:
-        """Rerun the clustering on new centres; rebuild the prototypes if features are given
+        """Rerun the clustering on new centers; rebuild the prototypes if features are given
         (else keep them: cluster ids of a new clustering do not match the old ones, so the
         caller should pass features). Returns the new labels."""
         labels = torch.from_numpy(cluster_points(means, self.k, method=method, seed=seed))

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import torch
 
+from gsffs.checkpoint import load_checkpoint
 from gsffs.errors import InputError
 from gsffs.model.feature_field import FeatureField
-from gsffs.model.gaussians import GaussianModel, load_checkpoint
+from gsffs.model.gaussians import GaussianModel
 
 
 @dataclass

@@ -7,7 +7,7 @@ texels tile [-1, 1] exactly, and ``padding_mode="border"`` so points outside the
 border texels (i.e. they are clamped onto the box).
 
 Kernel encoding of a Gaussian (mean m, covariance S, both in box coordinates): on each plane
-take the 2D centre and the 2x2 block of S (orthographic projection), place a 5x5 grid at
+take the 2D center and the 2x2 block of S (orthographic projection), place a 5x5 grid at
 {-2..2} sigma along the block's principal axes, weight each sample by exp(-0.5 (a^2 + b^2))
 (= the Gaussian kernel at that grid point, since the grid is in units of sigma) normalised to
 sum 1, and sum the three per-plane features (appendix A.3 says summed; section 3.1 says
@@ -61,20 +61,20 @@ def kernel_weights() -> torch.Tensor:
 
 
 class SceneBox:
-    """Axis-aligned box (centre, per-axis half-size) mapped affinely onto [-1, 1]^3.
+    """Axis-aligned box (center, per-axis half-size) mapped affinely onto [-1, 1]^3.
 
     Per-axis half-sizes use the full plane resolution along every axis; covariances are mapped
     with the same diagonal scaling, so anisotropy this introduces is accounted for exactly.
     """
 
-    def __init__(self, centre: torch.Tensor, half_size: torch.Tensor) -> None:
-        centre = torch.as_tensor(centre, dtype=torch.float64).reshape(3)
+    def __init__(self, center: torch.Tensor, half_size: torch.Tensor) -> None:
+        center = torch.as_tensor(center, dtype=torch.float64).reshape(3)
         half_size = torch.as_tensor(half_size, dtype=torch.float64).reshape(3)
-        if not (torch.isfinite(centre).all() and torch.isfinite(half_size).all()):
-            raise InputError("scene box centre/half-size must be finite")
+        if not (torch.isfinite(center).all() and torch.isfinite(half_size).all()):
+            raise InputError("scene box center/half-size must be finite")
         if (half_size <= 0).any():
             raise InputError(f"scene box half-sizes must be > 0, got {half_size.tolist()}")
-        self.centre = centre
+        self.center = center
         self.half_size = half_size
 
     @classmethod
@@ -105,23 +105,23 @@ class SceneBox:
 
     def normalize(self, xyz: torch.Tensor) -> torch.Tensor:
         """World points [..., 3] -> box coordinates (inside the box: [-1, 1]^3; not clamped)."""
-        c = self.centre.to(xyz)
+        c = self.center.to(xyz)
         h = self.half_size.to(xyz)
         return (xyz - c) / h
 
     def to_dict(self) -> dict:
         """JSON-able form."""
-        return {"centre": self.centre.tolist(), "half_size": self.half_size.tolist()}
+        return {"center": self.center.tolist(), "half_size": self.half_size.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> SceneBox:
         return cls(
-            torch.tensor(d["centre"], dtype=torch.float64),
+            torch.tensor(d["center"], dtype=torch.float64),
             torch.tensor(d["half_size"], dtype=torch.float64),
         )
 
     def __repr__(self) -> str:
-        return f"SceneBox(centre={self.centre.tolist()}, half_size={self.half_size.tolist()})"
+        return f"SceneBox(center={self.center.tolist()}, half_size={self.half_size.tolist()})"
 
 
 def _covariance(scales: torch.Tensor, quats: torch.Tensor) -> torch.Tensor:
@@ -325,16 +325,16 @@ class TriplaneField(torch.nn.Module):
         planes = torch.randn(3, dim, resolution, resolution, generator=generator) * init_std
         # channels-last storage: .to()/.double()/copy_/optimizer state keep it (preserve_format).
         self.planes = torch.nn.Parameter(planes.contiguous(memory_format=torch.channels_last))
-        self.register_buffer("box_centre", box.centre.clone().float())
+        self.register_buffer("box_center", box.center.clone().float())
         self.register_buffer("box_half_size", box.half_size.clone().float())
 
     # --- box --------------------------------------------------------------------------------
     @property
     def box(self) -> SceneBox:
-        return SceneBox(self.box_centre.detach().cpu(), self.box_half_size.detach().cpu())
+        return SceneBox(self.box_center.detach().cpu(), self.box_half_size.detach().cpu())
 
     def normalize(self, xyz: torch.Tensor) -> torch.Tensor:
-        return (xyz - self.box_centre.to(xyz)) / self.box_half_size.to(xyz)
+        return (xyz - self.box_center.to(xyz)) / self.box_half_size.to(xyz)
 
     def plane(self, name: str) -> torch.Tensor:
         """The [D, R, R] plane 'xy', 'xz' or 'yz' (a channels-last view)."""
@@ -374,11 +374,11 @@ class TriplaneField(torch.nn.Module):
         )  # [3, D, 1, P]
         return out[:, :, 0].transpose(1, 2)
 
-    def _centre_uv(self, xyz_n: torch.Tensor) -> torch.Tensor:
+    def _center_uv(self, xyz_n: torch.Tensor) -> torch.Tensor:
         return torch.stack([xyz_n[:, list(ax)] for ax in PLANE_AXES], 0)  # [3, P, 2]
 
     def query_points(self, xyz: torch.Tensor, backend: str | None = None) -> torch.Tensor:
-        """Centre lookup for arbitrary world points [P, 3] -> [P, D] (sum over the planes)."""
+        """Center lookup for arbitrary world points [P, 3] -> [P, D] (sum over the planes)."""
         if xyz.ndim != 2 or xyz.shape[1] != 3:
             raise InputError(f"points must be [P, 3], got {tuple(xyz.shape)}")
         if self._use_numba(backend):
@@ -389,7 +389,7 @@ class TriplaneField(torch.nn.Module):
         outs = []
         for start in range(0, len(xyz), self.chunk_size * 25):
             part = self.normalize(xyz[order[start : start + self.chunk_size * 25]])
-            outs.append(self._sample(self._centre_uv(part)).sum(0))
+            outs.append(self._sample(self._center_uv(part)).sum(0))
         if not outs:
             return xyz.new_zeros(0, self.dim)
         return _unpermute(torch.cat(outs, 0), order)
@@ -420,7 +420,7 @@ class TriplaneField(torch.nn.Module):
 
         ``cov`` is the world covariance [N, 3, 3] or a (scales [N, 3], quats [N, 4] wxyz) pair;
         ``mode`` "kernel" = scale-aware 5x5 kernel encoding, "center" = one lookup per plane at
-        the projected centre (the "No SE" ablation; ``cov`` is then ignored). ``backend``
+        the projected center (the "No SE" ablation; ``cov`` is then ignored). ``backend``
         overrides the field's ("auto" / "numba" / "torch") for this call.
         """
         if means.ndim != 2 or means.shape[1] != 3:
@@ -473,9 +473,9 @@ class TriplaneField(torch.nn.Module):
                 a = _principal_axes(sxx, sxy, syy, eps=1e-6)
             else:
                 a = _sqrtm_axes(sxx, sxy, syy)
-            centre = torch.stack([m_n[:, i], m_n[:, j]], -1)  # [N, 2]
-            # point_k = centre + A @ offset_k  -> [N, 25, 2]
-            uvs.append(centre[:, None, :] + torch.einsum("nij,kj->nki", a, offsets))
+            center = torch.stack([m_n[:, i], m_n[:, j]], -1)  # [N, 2]
+            # point_k = center + A @ offset_k  -> [N, 25, 2]
+            uvs.append(center[:, None, :] + torch.einsum("nij,kj->nki", a, offsets))
         return torch.stack(uvs, 1)
 
     def _kernel_chunk(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
@@ -504,10 +504,10 @@ class TriplaneField(torch.nn.Module):
 
     # --- checkpoints ------------------------------------------------------------------------
     def tensors(self, prefix: str = "triplane.") -> dict[str, torch.Tensor]:
-        """Named tensors for a safetensors checkpoint (planes, box centre and half-size)."""
+        """Named tensors for a safetensors checkpoint (planes, box center and half-size)."""
         return {
             f"{prefix}planes": self.planes.detach().contiguous(),
-            f"{prefix}box_centre": self.box_centre.detach().contiguous(),
+            f"{prefix}box_center": self.box_center.detach().contiguous(),
             f"{prefix}box_half_size": self.box_half_size.detach().contiguous(),
         }
 
@@ -526,7 +526,11 @@ class TriplaneField(torch.nn.Module):
     ) -> TriplaneField:
         try:
             planes = tensors[f"{prefix}planes"]
-            box = SceneBox(tensors[f"{prefix}box_centre"], tensors[f"{prefix}box_half_size"])
+            # files written before the spelling was unified say "box_centre"
+            center = tensors.get(f"{prefix}box_center", tensors.get(f"{prefix}box_centre"))
+            if center is None:
+                raise KeyError(f"{prefix}box_center")
+            box = SceneBox(center, tensors[f"{prefix}box_half_size"])
         except KeyError as exc:
             raise InputError(f"checkpoint lacks triplane tensor {exc}") from None
         if planes.ndim != 4 or planes.shape[0] != 3 or planes.shape[2] != planes.shape[3]:

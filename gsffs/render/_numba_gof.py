@@ -1,6 +1,6 @@
 """Numba CPU kernels of the GoF ray-Gaussian rasterizer (forward and backward); see ``gof``.
 
-Same layout as the EWA kernels (``_numba_kernels``, METHOD_NOTES 5): ``prange`` over tiles,
+Same layout as the EWA kernels (``_numba_kernels``, docs/method.md §5): ``prange`` over tiles,
 the tile's front-to-back list outer, its pixels inner and branch-free so LLVM vectorises
 them; per pixel the forward keeps the final transmittance and the count of entries up to
 its last blended Gaussian, and the backward walks back to front from there, recomputing
@@ -12,9 +12,9 @@ row-major 3x3), ``K`` (9..14, the first two columns of a 3x3, row-major 3x2), ``
 e = K (rx - ux, ry - uy), a = |d|^2, b = B.r, depth t = -b / a, power = -|e|^2 / (2 a),
 alpha = min(0.99, opacity exp(power)); normal = -normalise(W^T d). This is GoF's
 a = r^T M r, b_GoF = 2 B.r, c - b_GoF^2 / 4a with M = W^T W written without cancellation:
-|o x d|^2 / |d|^2 = |o|^2 - (o.d)^2 / |d|^2 (o = camera centre in the Gaussian's
+|o x d|^2 / |d|^2 = |o|^2 - (o.d)^2 / |d|^2 (o = camera center in the Gaussian's
 normalised frame), o x W r = K (r - r_c) because o x W r_c = 0 on the ray r_c through the
-centre (u = its image-plane point). GoF evaluates c - b^2/4a in double on the GPU; in
+center (u = its image-plane point). GoF evaluates c - b^2/4a in double on the GPU; in
 float32 it loses ~ eps |o|^2 (|o| = distance / scale ~ 1e3..1e4), this form ~ eps |o|.
 
 Extra per-pixel outputs, blended with the colour weights w = T alpha: the normal (3), the

@@ -1,6 +1,6 @@
 """Numba CPU kernels of rasterize-to-pixels (forward and backward); see ``rasterize_pixels``.
 
-Layout ("tile-SIMD", METHOD_NOTES section 5): ``prange`` over tiles; inside a tile the
+Layout ("tile-SIMD", docs/method.md §5): ``prange`` over tiles; inside a tile the
 Gaussians of its front-to-back list are the outer loop and the tile's pixels the inner,
 branch-free loop (selects instead of branches), so LLVM vectorises it. Per pixel the
 forward pass keeps the final transmittance and the count of list entries up to its last

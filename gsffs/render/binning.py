@@ -1,10 +1,10 @@
 """Tile binning: which 16x16 tiles each projected Gaussian touches, sorted by (tile, depth).
 
-A Gaussian covers the tiles of its 3-sigma square box (centre +- radius), as gsplat's
+A Gaussian covers the tiles of its 3-sigma square box (center +- radius), as gsplat's
 ``isect_tiles``: tiles [floor((m - r) / T), ceil((m + r) / T)) in x and y, clamped to the
 image. The sort is a counting sort in numba (two O(N + M) passes after one O(N log N)
 argsort of the depths): numpy's lexsort on (tile, depth) cost as much as the forward pass at
-30k Gaussians (METHOD_NOTES 5).
+30k Gaussians (docs/method.md §5).
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
 """Gaussian Opacity Fields (GoF) ray-Gaussian rasterization: the second rasterizer mode.
 
 Instead of splatting the EWA-projected 2D Gaussian, every (pixel ray, Gaussian) pair is
-evaluated in 3D, as GoF's CUDA rasterizer does (METHOD_NOTES 4): in the Gaussian's frame,
+evaluated in 3D, as GoF's CUDA rasterizer does (docs/method.md §4): in the Gaussian's frame,
 with the pixel ray r = ((x + 0.5 - cx) / fx, (y + 0.5 - cy) / fy, 1) in the camera frame
-(the real principal point; GoF hard-codes the image centre), the Gaussian's value along the
+(the real principal point; GoF hard-codes the image center), the Gaussian's value along the
 ray peaks at depth t* = -b / 2a with value exp(power), power = -(c - b^2 / 4a) / 2
 (a = r^T M r, b = 2 B.r, c = C; M = R^T S^-2 R, B = t^T S^-2 R, C = t^T S^-2 t, t the camera
-centre in the Gaussian's frame, S^-2 = 1 / (s^2 + 1e-7) as GoF). alpha = min(0.99,
+center in the Gaussian's frame, S^-2 = 1 / (s^2 + 1e-7) as GoF). alpha = min(0.99,
 opacity exp(power)); pairs with t* <= near or alpha < 1/255 are skipped; compositing,
-termination, pixel centres and the median contributor follow ``reference`` (the EWA path).
+termination, pixel centers and the median contributor follow ``reference`` (the EWA path).
 
 Outputs (:class:`GofMaps`), all from one pass, weights w_i = T_i alpha_i:
 
@@ -50,8 +50,9 @@ from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import _numba_gof as G
 from gsffs.render.binning import bin_gaussians
 from gsffs.render.projection import project_gaussians
-from gsffs.render.rasterize_pixels import _entry_buffers, _np, _sum_entries, _ThreadCount
+from gsffs.render.rasterize_pixels import _entry_buffers, _np, _sum_entries
 from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
+from gsffs.threads import numba_threads
 
 __all__ = [
     "GOF_FAR",
@@ -93,7 +94,7 @@ def gof_ray_params(
     Gaussians and the pose. Columns: W (0..8) = S^-1 R_cg (rows: the Gaussian's axes in the
     camera frame over their scales), so d = W r is the ray direction in the Gaussian's
     normalised frame and M = W^T W; K (9..14) = first two columns of [o]_x W with
-    o = -W mu the camera centre in that frame (mu: camera-frame centre); u (15..16) =
+    o = -W mu the camera center in that frame (mu: camera-frame center); u (15..16) =
     mu_xy / mu_z; B (17..19) = W^T o (GoF's B). No division can give NaN: Gaussians with
     |mu_z| <= ``eps`` get u = mu_xy (they are behind the near plane, never rasterized).
     """
@@ -102,7 +103,7 @@ def gof_ray_params(
     r_cg = rot @ quat_to_matrix(quats)  # [N, 3, 3]: columns = local axes in the camera frame
     s_inv = (scales * scales + SCALE_EPS2).rsqrt()
     w = s_inv[:, :, None] * r_cg.transpose(-1, -2)  # [N, 3, 3]
-    o = -(w @ mu[:, :, None])[..., 0]  # camera centre, normalised Gaussian frame
+    o = -(w @ mu[:, :, None])[..., 0]  # camera center, normalised Gaussian frame
     kmat = torch.linalg.cross(o[:, :, None].expand_as(w), w, dim=1)  # column j = o x w_j
     z = mu[:, 2]
     z_safe = torch.where(z.abs() > eps, z, torch.ones_like(z))
@@ -115,7 +116,7 @@ def gof_ray_params(
 def pixel_rays(
     width: int, height: int, fx: float, fy: float, cx: float, cy: float, dtype: torch.dtype
 ) -> tuple[Tensor, Tensor]:
-    """(rays_x [W], rays_y [H]): ray r = (rays_x[x], rays_y[y], 1) through pixel centres."""
+    """(rays_x [W], rays_y [H]): ray r = (rays_x[x], rays_y[y], 1) through pixel centers."""
     rays_x = ((torch.arange(width, dtype=dtype) + 0.5) - cx) / fx
     rays_y = ((torch.arange(height, dtype=dtype) + 0.5) - cy) / fy
     return rays_x, rays_y
@@ -349,7 +350,7 @@ class _RasterizeGof(torch.autograd.Function):
         med_pos = np.empty(hw, np.int32)
         median = np.empty(hw, np.int64)
         tile_pairs = np.zeros(tiles_x * tiles_y, np.int64)
-        with _ThreadCount(n_threads):
+        with numba_threads(n_threads):
             if height > 0 and width > 0:
                 G.forward_kernel(
                     arrays[0], bounds, *arrays[1:], bg, rx, ry, offs, ids, width, height,
@@ -400,7 +401,7 @@ class _RasterizeGof(torch.autograd.Function):
             grad(v_dist, hw),
         )
         grads = np.zeros((n, G.N_GRAD_FIXED + n_ch), colors.dtype)
-        with _ThreadCount(n_threads):
+        with numba_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
                 entry, written = _entry_buffers(len(ids), G.N_GRAD_FIXED + n_ch, colors.dtype)
                 G.backward_kernel(

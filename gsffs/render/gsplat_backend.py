@@ -1,6 +1,6 @@
 """CUDA backend: ``gsplat.rasterization`` (gsplat >= 1.4, ``pip install gsffs[cuda]``).
 
-Same conventions as the CPU path (world-to-camera viewmat, pixel centres at +0.5, conic
+Same conventions as the CPU path (world-to-camera viewmat, pixel centers at +0.5, conic
 layout, expected depth). Differences, by gsplat's design:
 
 * the Mip-Splatting 3D filter is applied here, before gsplat (gsplat has none);

@@ -5,7 +5,7 @@ covariance R S S^T R^T projected with the Jacobian of the perspective projection
 projected x/z, y/z clamped a little beyond the field of view so that Gaussians far outside
 the image do not get exploding Jacobians), a 0.3 px^2 low-pass dilation, the inverse 2D
 covariance ("conic") and integer 3-sigma radii. Optional: Mip-Splatting's 3D smoothing
-filter (METHOD_NOTES 4) and the antialiased 2D filter (gsplat ``rasterize_mode="antialiased"``).
+filter (docs/method.md §4) and the antialiased 2D filter (gsplat ``rasterize_mode="antialiased"``).
 
 Culled Gaussians keep their slot ([N]-sized outputs) with radius 0; their other outputs are
 finite but meaningless, and the rasterizer never reads them. Every division uses a safe
@@ -28,7 +28,7 @@ FOV_CLAMP = 1.3  # clamp x/z, y/z to 1.3x the field of view for the Jacobian (3D
 class Projected:
     """Per-Gaussian projection results, all [N]-sized (culled ones have radius 0)."""
 
-    means2d: torch.Tensor  # [N, 2] pixel coordinates (pixel centres at +0.5)
+    means2d: torch.Tensor  # [N, 2] pixel coordinates (pixel centers at +0.5)
     conics: torch.Tensor  # [N, 3] inverse 2D covariance (a, b, c): [[a, b], [b, c]]
     depths: torch.Tensor  # [N] camera-frame z
     opacities: torch.Tensor  # [N] opacity after the optional 3D filter / antialiasing
@@ -87,7 +87,7 @@ def project_gaussians(
     m = a * scales[:, None, :]  # [N, 3 (row), 3 (column)]
 
     tan_fovx, tan_fovy = 0.5 * width / fx, 0.5 * height / fy
-    # gsplat's limits: the real (possibly off-centre) image extent plus 30% of the half FOV.
+    # gsplat's limits: the real (possibly off-center) image extent plus 30% of the half FOV.
     lim_x_pos = (width - cx) / fx + (FOV_CLAMP - 1) * tan_fovx
     lim_x_neg = cx / fx + (FOV_CLAMP - 1) * tan_fovx
     lim_y_pos = (height - cy) / fy + (FOV_CLAMP - 1) * tan_fovy

@@ -1,6 +1,6 @@
 """The one public rasterizer: 3D Gaussians + per-Gaussian channels -> maps, differentiable.
 
-Pipeline (METHOD_NOTES 5, as gsplat): projection in plain torch (autograd carries gradients
+Pipeline (docs/method.md §5, as gsplat): projection in plain torch (autograd carries gradients
 to the Gaussians and to the pose), tile binning, then rasterize-to-pixels by a backend:
 
 * ``"numba"``: the CPU kernels (``gsffs.render.rasterize_pixels``), the CPU default;
@@ -45,7 +45,7 @@ class RenderOutput:
     alpha: torch.Tensor  # [H, W] accumulated opacity, 1 - final transmittance
     depth: torch.Tensor  # [H, W] expected depth sum(w z) / alpha; 0 where alpha == 0
     median_depth: torch.Tensor | None  # [H, W] z of the median contributor; None for gsplat
-    means2d: torch.Tensor  # [N, 2] projected centres; .grad = view-space gradient
+    means2d: torch.Tensor  # [N, 2] projected centers; .grad = view-space gradient
     radii: torch.Tensor  # [N] int32 3-sigma radius in pixels, 0 = culled
     visible: torch.Tensor  # [N] bool, radii > 0
     depths: torch.Tensor  # [N] camera-frame z
@@ -417,7 +417,7 @@ def _rasterize_gof(
         proj.means2d, proj.radii, proj.depths, width, height, tile_size
     )
     params = gof_ray_params(means, quats, scales, viewmat)
-    # Columns 15-16 hold the centre's ray (mu_x / mu_z, mu_y / mu_z): take them from the 2D
+    # Columns 15-16 hold the center's ray (mu_x / mu_z, mu_y / mu_z): take them from the 2D
     # means, the same function of the Gaussian, so that means2d.grad is the view-space
     # gradient densification needs (GoF computes that statistic on the side).
     f = params.new_tensor([fx, fy])
@@ -472,7 +472,7 @@ def render_at_twist(
     """Render at exp(xi) @ viewmat (left update on world-to-camera, xi = (rho, theta)).
 
     ``translation_scale`` multiplies rho (e.g. the scene depth), so that one learning rate fits
-    rotation and translation (METHOD_NOTES 3). ``kwargs`` go to ``rasterize``.
+    rotation and translation (docs/method.md §3). ``kwargs`` go to ``rasterize``.
     """
     if not isinstance(xi, torch.Tensor) or xi.shape != (6,):
         raise InputError(f"xi: expected a [6] tensor (rho, theta), got {getattr(xi, 'shape', xi)}")

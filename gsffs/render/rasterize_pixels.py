@@ -2,7 +2,7 @@
 
 :func:`rasterize_to_pixels` has the signature and semantics of
 :func:`gsffs.render.reference.rasterize_to_pixels_reference` (see that module for the exact
-rules: pixel centres, conic, skips, early termination, background, median ids) and is
+rules: pixel centers, conic, skips, early termination, background, median ids) and is
 differentiable in ``means2d``, ``conics``, ``opacities``, ``colors`` and ``background``.
 float32 is the fast path; float64 works too (gradcheck), with an exact ``exp``.
 
@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import threading
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
 
 from gsffs.render import _numba_kernels as K
 from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
+from gsffs.threads import numba_threads
 
 __all__ = ["rasterize_to_pixels", "count_pairs"]
 
@@ -35,25 +35,6 @@ _CONSTS = {
     np.dtype(np.float32): K.make_consts(np.float32, ALPHA_MIN, ALPHA_MAX, T_MIN),
     np.dtype(np.float64): K.make_consts(np.float64, ALPHA_MIN, ALPHA_MAX, T_MIN),
 }
-
-
-class _ThreadCount:
-    """Context manager: ``numba.set_num_threads(n)`` for a block, restored after."""
-
-    def __init__(self, n_threads: int | None):
-        self.n_threads = n_threads
-        self.saved: int | None = None
-
-    def __enter__(self):
-        if self.n_threads is not None:
-            self.saved = numba.get_num_threads()
-            numba.set_num_threads(int(self.n_threads))
-        return self
-
-    def __exit__(self, *exc):
-        if self.saved is not None:
-            numba.set_num_threads(self.saved)
-        return False
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -208,7 +189,7 @@ class _RasterizeToPixels(torch.autograd.Function):
             height,
             tile_size,
         )
-        with _ThreadCount(n_threads):
+        with numba_threads(n_threads):
             render, t_final, last, median, pairs = _forward_numpy(*arrays, width, height, tile_size)
         if stats is not None:
             stats["pairs"] = pairs
@@ -236,7 +217,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         v_render_np = _np(v_render.to(t_final_t.dtype))
         v_alpha_np = _np(v_alpha.to(t_final_t.dtype))
         grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
-        with _ThreadCount(n_threads):
+        with numba_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
                 entry_grads, written = _entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
                 K.backward_kernel(
@@ -358,5 +339,5 @@ def count_pairs(
         height,
         tile_size,
     )
-    with _ThreadCount(n_threads):
+    with numba_threads(n_threads):
         return _forward_numpy(*arrays, width, height, tile_size)[-1]

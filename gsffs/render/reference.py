@@ -2,7 +2,7 @@
 
 It defines the semantics the numba kernels must reproduce (tests compare them):
 
-* Pixel (x, y) has its centre at (x + 0.5, y + 0.5) (COLMAP / gsplat convention).
+* Pixel (x, y) has its center at (x + 0.5, y + 0.5) (COLMAP / gsplat convention).
 * ``tile_offsets`` [n_tiles + 1] and ``flatten_ids`` [M]: the Gaussians of tile t
   (row-major, t = ty * tiles_x + tx, tiles of ``tile_size`` pixels) are
   ``flatten_ids[tile_offsets[t]:tile_offsets[t + 1]]``, sorted front to back.

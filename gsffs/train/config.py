@@ -1,6 +1,6 @@
 """Training configuration: one typed config, two named profiles.
 
-``paper``: the paper's numbers (METHOD_NOTES 2): 50k iterations, photometric only until 15k,
+``paper``: the paper's numbers (docs/method.md §2): 50k iterations, photometric only until 15k,
 densification until 15k (every 600 until 7.5k, 400 after), images downscaled x4 until 7.5k,
 GoF regularisers from 15k to the end; learning rates as GoF.
 ``cpu``: the geometry schedule in proportion (one fifth), sized so that fox's geometry phase

@@ -159,7 +159,7 @@ class JointStep:
         return self.field.encoders(image.permute(2, 0, 1)[None])
 
     def sample(self, rendered: Rendered, num: int) -> torch.Tensor:
-        """Pixel centres [M, 2] where the full-resolution render is opaque."""
+        """Pixel centers [M, 2] where the full-resolution render is opaque."""
         valid = rendered.full.alpha.detach() > self.cfg.min_alpha
         ys, xs = torch.nonzero(valid, as_tuple=True)
         if len(xs) == 0:

@@ -84,7 +84,7 @@ def info_nce(f3d: torch.Tensor, f2d: torch.Tensor, tau: float = 0.05) -> torch.T
 
 def sinkhorn(scores: torch.Tensor, eps: float = 1.0, iterations: int = 10) -> torch.Tensor:
     """Sinkhorn-Knopp: the entropic transport plan Q [N, K] of exp(scores / eps) with uniform
-    marginals, rows summing to 1/N and columns to 1/K (METHOD_NOTES 3).
+    marginals, rows summing to 1/N and columns to 1/K (docs/method.md §3).
 
     Log-domain (logsumexp) scaling, so scores / eps of any size cannot overflow. Each iteration
     normalises columns then rows, so on return the row sums are exact and the column sums are

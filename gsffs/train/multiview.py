@@ -6,8 +6,8 @@ of the NCE / PRO losses with cross-view ones.
 
 Conventions: poses are world-to-camera [4, 4] (OpenCV axes, as COLMAP); depths are camera z
 (what the rasterizer renders), 0 / NaN / inf where nothing was rendered; pixel positions are
-(x, y) in the COLMAP convention, the centre of the top-left pixel at (0.5, 0.5), so pixel
-(col, row) has centre (col + 0.5, row + 0.5) and ``pixels.long()`` gives (col, row).
+(x, y) in the COLMAP convention, the center of the top-left pixel at (0.5, 0.5), so pixel
+(col, row) has center (col + 0.5, row + 0.5) and ``pixels.long()`` gives (col, row).
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ def random_nearby_pose(
 
     R: a rotation about a uniformly random axis by an angle uniform in [0, max_rot_deg];
     t: a uniformly random direction times a length uniform in [0, max_trans]. Left-multiplied,
-    R turns the camera about its own centre, and the centre moves by exactly |t|, so both
-    bounds hold for the relative pose (rotation angle, camera-centre distance).
+    R turns the camera about its own center, and the center moves by exactly |t|, so both
+    bounds hold for the relative pose (rotation angle, camera-center distance).
     """
     dtype = w2c.dtype if w2c.is_floating_point() else torch.float64
     axis = _unit(torch.randn(3, generator=generator, dtype=torch.float64))
@@ -58,7 +58,7 @@ def sample_pixels(
     generator: torch.Generator | None = None,
     mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """n distinct random pixel centres [n, 2] (x, y) as float32, from ``mask`` [H, W] (True =
+    """n distinct random pixel centers [n, 2] (x, y) as float32, from ``mask`` [H, W] (True =
     allowed) when given. Returns fewer than n (all allowed pixels, shuffled) if fewer exist."""
     if mask is not None:
         if tuple(mask.shape) != (height, width):
@@ -88,8 +88,8 @@ def _lookup_depth(depth: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tens
     h, w = depth.shape
     x, y = pixels[:, 0], pixels[:, 1]
     inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-    # Tap positions in index space (pixel centre at index + 0.5), clamped at the border so
-    # the half pixel between the outermost centres and the image edge extrapolates flat.
+    # Tap positions in index space (pixel center at index + 0.5), clamped at the border so
+    # the half pixel between the outermost centers and the image edge extrapolates flat.
     xi, yi = (x - 0.5).clamp(0, w - 1), (y - 0.5).clamp(0, h - 1)
     x0 = xi.floor().clamp(max=max(w - 2, 0)).long()
     y0 = yi.floor().clamp(max=max(h - 2, 0)).long()

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from gsffs.atomic import write_text_atomic
+from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.configs import to_dict
 from gsffs.data import Scene
 from gsffs.data.depth_points import points_from_depth
@@ -38,8 +39,9 @@ from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.densify import DensifyStats, densify_and_prune, reset_opacity
 from gsffs.model.feature_field import FeatureField
 from gsffs.model.filter3d import compute_3d_filter
-from gsffs.model.gaussians import GaussianModel, load_checkpoint, save_checkpoint
+from gsffs.model.gaussians import GaussianModel
 from gsffs.render import rasterize
+from gsffs.threads import set_threads
 from gsffs.train.config import TrainConfig
 from gsffs.train.features import JointStep
 from gsffs.train.losses import depth_normal_loss, photometric_loss, psnr
@@ -105,7 +107,7 @@ def load_views(scene: Scene, indices: list[int], factor: int = 1) -> list[View]:
 
 
 def camera_extent(scene: Scene, indices: list[int]) -> float:
-    """3DGS's scene extent: 1.1 x the largest distance of a camera centre from their mean."""
+    """3DGS's scene extent: 1.1 x the largest distance of a camera center from their mean."""
     c = scene.centers[indices]
     return float(1.1 * np.linalg.norm(c - c.mean(0), axis=1).max()) or 1.0
 
@@ -140,7 +142,7 @@ class Trainer:
                 f"geometry.render_mode must be 'ewa' or 'gof', got {self.g.render_mode!r}"
             )
         if cfg.n_threads > 0:
-            torch.set_num_threads(cfg.n_threads)
+            set_threads(cfg.n_threads)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.extent = camera_extent(scene, self.indices)
