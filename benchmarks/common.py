@@ -33,10 +33,10 @@ def open_trained_run(args: argparse.Namespace):
     """Set torch / numba to ``args.threads`` and load (scene, model) of ``args``."""
 
     from gsffs.data import load_scene
-    from gsffs.localize.pipeline import resolve_model
+    from gsffs.model.scene_file import load_model
 
     set_threads(args.threads)
-    return load_scene(args.data, downscale=args.downscale), resolve_model(args.run)
+    return load_scene(args.data, downscale=args.downscale), load_model(args.run)
 
 
 def write_report(json_path: str | Path, report: dict, table: str) -> None:

@@ -45,7 +45,8 @@ def perturbed(w2c: np.ndarray, deg: float, shift: float, rng: np.random.Generato
 
 def run(args: argparse.Namespace) -> dict:
     from gsffs.geometry import rotation_error_deg, translation_error
-    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
+    from gsffs.localize.config import LOCALIZE_PROFILES
+    from gsffs.localize.pipeline import Localizer
 
     scene, model = open_trained_run(args)
     queries = scene.split("query")

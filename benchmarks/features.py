@@ -35,12 +35,12 @@ def run_joint(args: argparse.Namespace) -> dict:
     """Train (geometry if needed, then) the joint phase here and measure it (child process)."""
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.data import load_scene
-    from gsffs.model.scene_file import load_scene_model
-    from gsffs.train.config import profile
+    from gsffs.model.scene_file import SceneModel
+    from gsffs.train.config import TRAIN_PROFILES
     from gsffs.train.inspect import agreement, save_inspection
     from gsffs.train.trainer import Trainer
 
-    cfg = profile("cpu")
+    cfg = TRAIN_PROFILES["cpu"]
     cfg = apply_overrides(
         cfg, {"image_downscale": args.downscale, **parse_set_args(args.overrides)}
     )
@@ -57,7 +57,7 @@ def run_joint(args: argparse.Namespace) -> dict:
     result = trainer.train(until=cfg.total_iterations, resume=True, progress=True)
     joint_seconds = time.perf_counter() - t0
     joint_iterations = cfg.total_iterations - cfg.geometry.iterations
-    model = load_scene_model(args.out)
+    model = SceneModel.load(args.out)
     queries = scene.split("query") or scene.split("mapping")
     agree = agreement(model, scene, queries)
     renders = []

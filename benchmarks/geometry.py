@@ -51,12 +51,12 @@ def run_one(
     """Train one configuration in this process and evaluate it (called in a subprocess)."""
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.data import load_scene
-    from gsffs.model.scene_file import load_scene_model
-    from gsffs.train.config import profile
+    from gsffs.model.scene_file import SceneModel
+    from gsffs.train.config import TRAIN_PROFILES
     from gsffs.train.nvs import evaluate_nvs
     from gsffs.train.trainer import Trainer
 
-    cfg = profile("cpu")
+    cfg = TRAIN_PROFILES["cpu"]
     sets = {"image_downscale": downscale, "geometry.render_mode": mode}
     if mode == "ewa":  # plain 3DGS: no GoF regularisers
         sets.update({"geometry.lambda_distortion": 0.0, "geometry.lambda_normal": 0.0})
@@ -65,7 +65,7 @@ def run_one(
     t0 = time.perf_counter()
     result = Trainer(scene, cfg, out).train(until=cfg.geometry.iterations, progress=True)
     train_s = time.perf_counter() - t0
-    model = load_scene_model(out)
+    model = SceneModel.load(out)
     views = scene.split("query") or scene.split("mapping")
     nvs = evaluate_nvs(model, scene, views)
     contact_sheet(model, scene, views[:: max(1, len(views) // 4)][:4], Path(sheet))

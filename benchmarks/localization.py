@@ -54,16 +54,9 @@ def _set_threads(threads: int | None) -> int:
 def train_config(downscale: float, quick: bool, overrides: list[str]):
     """The cpu profile (or, --quick, the demo's quick schedule) at ``downscale``, plus --set."""
     from gsffs.configs import apply_overrides, parse_set_args
-    from gsffs.train.config import profile, scaled_profile
+    from gsffs.train.config import TRAIN_PROFILES
 
-    if quick:
-        from gsffs.demo import QUICK
-
-        cfg = apply_overrides(
-            scaled_profile(QUICK.geometry_iterations, QUICK.total_iterations), QUICK.train
-        )
-    else:
-        cfg = profile("cpu")
+    cfg = TRAIN_PROFILES["room-quick" if quick else "cpu"]
     return apply_overrides(cfg, {"image_downscale": downscale, **parse_set_args(overrides)})
 
 
@@ -159,24 +152,18 @@ def structure_map_bytes(smap) -> int:
 
 def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.atomic import write_json_atomic, write_text_atomic
-    from gsffs.configs import apply_overrides
     from gsffs.data import load_scene
     from gsffs.errors import InputError
     from gsffs.geometry import write_poses
+    from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.evaluate import evaluate_poses, markdown_table
-    from gsffs.localize.pipeline import (
-        LOCALIZE_PROFILES,
-        Localizer,
-        initial_poses,
-        localize_queries,
-        resolve_model,
-    )
-    from gsffs.localize.private_scene import export_private
+    from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.localize.structure import (
         StructureConfig,
         build_structure_map,
         localize_structure,
     )
+    from gsffs.model.scene_file import export_private, load_model
 
     t_start = time.perf_counter()
     out = Path(args.out)
@@ -189,18 +176,13 @@ def benchmark(args: argparse.Namespace) -> dict:
         training = {**train(args, run), "trained_here": True}
     threads = _set_threads(args.threads)
 
-    model = resolve_model(run)
-    # The model's working resolution, as `gsffs localize` uses by default.
-    downscale = float(model.meta.get("config", {}).get("image_downscale", 1.0))
+    model = load_model(run)
+    downscale = model.downscale  # as `gsffs localize` uses by default
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     queries = scene.split("query")
     if not queries or not scene.split("mapping"):
         raise InputError("the benchmark needs a mapping and a query split", args.data)
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"])
-    if args.quick:
-        from gsffs.demo import QUICK
-
-        cfg = apply_overrides(cfg, QUICK.localize)
+    cfg = LOCALIZE_PROFILES["cpu"]
     truth = {scene.names[i]: scene.w2c[i] for i in queries}
     metric = bool(scene.source.get("metric", False))
     distance = scene.scale_facts()["median_camera_distance"]
@@ -250,7 +232,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         if mode == "feature":
             loc = feature
         elif mode == "privacy":  # from the exported file, not the full model in memory
-            loc = Localizer(resolve_model(private_path), scene, mode, cfg)
+            loc = Localizer(load_model(private_path), scene, mode, cfg)
         else:
             loc = Localizer(model, scene, mode, cfg)
         t0 = time.perf_counter()

@@ -36,7 +36,8 @@ PRIVACY_SCHEDULES = {"L-BFGS 20 + 30, plain CE (label_smoothing 0)": dict(label_
 
 def run(args: argparse.Namespace) -> dict:
     from gsffs.geometry import rotation_error_deg, translation_error
-    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses
+    from gsffs.localize.config import LOCALIZE_PROFILES
+    from gsffs.localize.pipeline import Localizer, initial_poses
 
     scene, model = open_trained_run(args)
     queries = scene.split("query")[: args.queries]

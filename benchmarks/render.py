@@ -88,7 +88,7 @@ def intersections_per_tile(n, width, height, gauss_scale) -> float:
     scene, cam = make_scene(n, 1, width, height, gauss_scale)
     with torch.no_grad():
         proj = project_gaussians(*scene[:4], torch.eye(4), *cam)
-        flat = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height)[1]
+        flat = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height).flatten_ids
     return flat.numel() / (math.ceil(width / 16) * math.ceil(height / 16))
 
 
@@ -121,7 +121,8 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     import numba
     import torch
 
-    from gsffs.render import bin_gaussians, project_gaussians, rasterize, render_at_twist
+    from gsffs.geometry import left_update
+    from gsffs.render import bin_gaussians, project_gaussians, rasterize
 
     if threads:
         set_threads(threads)
@@ -138,16 +139,17 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     def forward_backward():
         leaves = [x.clone().requires_grad_(True) for x in scene]
         xi = torch.zeros(6, requires_grad=True)
-        out = render_at_twist(xi, viewmat, *leaves, cam, backend=backend, n_threads=threads or None)
+        pose = left_update(xi, viewmat)
+        out = rasterize(*leaves, pose, cam, backend=backend, n_threads=threads or None)
         loss = (out.render * w).sum() + out.alpha.sum() + 0.1 * out.depth.sum()
         loss.backward()
         return out, xi.grad
 
     with torch.no_grad():  # the intersection count decides whether the reference fits
         proj = project_gaussians(*scene[:4], viewmat, *cam)
-        n_isect = int(
-            bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height)[1].numel()
-        )
+        n_isect = bin_gaussians(
+            proj.means2d, proj.radii, proj.depths, width, height
+        ).n_intersections
     dense = 256 * n_isect
     rec = {
         "n_gaussians": n, "width": width, "height": height, "channels": n_ch,
@@ -184,7 +186,7 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
         # Compare against the numba kernel here (after the reference's peak was read).
         leaves = [x.clone().requires_grad_(True) for x in scene]
         xi = torch.zeros(6, requires_grad=True)
-        fast = render_at_twist(xi, viewmat, *leaves, cam, backend="numba")
+        fast = rasterize(*leaves, left_update(xi, viewmat), cam, backend="numba")
         loss = (fast.render * w).sum() + fast.alpha.sum() + 0.1 * fast.depth.sum()
         loss.backward()
         fast_grad = xi.grad

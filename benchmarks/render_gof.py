@@ -8,7 +8,8 @@ cheap torch work), EWA with C + 1 channels (``rasterize`` blends the depth as on
 GoF with C channels plus its normal, depth, median depth and distortion. The machine's
 float32 matmul rate is printed alongside (noisy shared machine, docs/method.md §5).
 
-    python benchmarks/render_gof.py [--n 30000] [--size 320 240] [--channels 16]
+    python benchmarks/render_gof.py [--n 30000] [--size 320 240] [--channels 16] \
+        [--json benchmarks/results/render_gof.json]
 """
 
 from __future__ import annotations
@@ -22,11 +23,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from common import write_report  # noqa: E402
 from render import calibrate_scale, make_scene, matmul_gflops  # noqa: E402
 
 from gsffs.render import bin_gaussians, project_gaussians  # noqa: E402
-from gsffs.render.gof import GOF_NEAR, gof_ray_params, rasterize_gof  # noqa: E402
-from gsffs.render.rasterize_pixels import rasterize_to_pixels  # noqa: E402
+from gsffs.render.ewa import rasterize_to_pixels  # noqa: E402
+from gsffs.render.gof import gof_ray_params, rasterize_gof  # noqa: E402
+from gsffs.render.reference import GOF_NEAR  # noqa: E402
 from gsffs.threads import set_threads
 
 
@@ -48,6 +51,7 @@ def main() -> None:
     ap.add_argument("--channels", type=int, default=16)
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here (+ .md)")
     args = ap.parse_args()
     if args.threads:
         set_threads(args.threads)
@@ -57,18 +61,19 @@ def main() -> None:
         args.n, args.channels, width, height, scale
     )
     fx, fy, cx, cy = cam[:4]
+    gflops_start = matmul_gflops()
     viewmat = torch.eye(4)
     with torch.no_grad():
         proj = project_gaussians(
             means, quats, scales, opac, viewmat, fx, fy, cx, cy, width, height, near=GOF_NEAR
         )
-        offs, ids = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height)
+        bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height)
         params = gof_ray_params(means, quats, scales, viewmat)
     ewa_colors = torch.cat([channels, proj.depths[:, None]], 1)
-    n_tiles = offs.numel() - 1
+    n_isect = bins.n_intersections
     print(
-        f"N={args.n} {width}x{height} C={args.channels}: {ids.numel()} intersections "
-        f"({ids.numel() / n_tiles:.0f} per tile), matmul {matmul_gflops():.0f} GFLOP/s"
+        f"N={args.n} {width}x{height} C={args.channels}: {n_isect} intersections "
+        f"({n_isect / bins.n_tiles:.0f} per tile), matmul {gflops_start:.0f} GFLOP/s"
     )
     g = torch.Generator().manual_seed(1)
     w_render = torch.randn(height, width, args.channels, generator=g)
@@ -79,16 +84,13 @@ def main() -> None:
     def ewa(backward: bool, stats: dict):
         leaves = [x.clone().requires_grad_(backward) for x in (proj.means2d, proj.conics, opac)]
         col = ewa_colors.clone().requires_grad_(backward)
-        render, alpha, _ = rasterize_to_pixels(*leaves, col, offs, ids, width, height, stats=stats)
+        render, alpha, _ = rasterize_to_pixels(*leaves, col, bins, stats=stats)
         if backward:
             ((render * w_ewa).sum() + (alpha * w_map).sum()).backward()
 
     def gof(backward: bool, stats: dict):
         leaves = [x.clone().requires_grad_(backward) for x in (params, opac, channels)]
-        out = rasterize_gof(
-            leaves[0], leaves[1], leaves[2], offs, ids, width, height, fx, fy, cx, cy,
-            stats=stats,
-        )  # fmt: skip
+        out = rasterize_gof(*leaves, bins, fx, fy, cx, cy, stats=stats)
         if backward:
             loss = (out.render * w_render).sum() + (out.normal * w_normal).sum()
             loss = (
@@ -122,6 +124,51 @@ def main() -> None:
         f"gof / ewa pairs/s: forward {(gp / gf) / (ep / ef):.2f}, "
         f"fwd+bwd {(gp / gb) / (ep / eb):.2f}"
     )
+    if args.json is not None:
+        gflops_end = matmul_gflops()
+        threads = torch.get_num_threads()
+        command = " ".join(["python", "benchmarks/render_gof.py", *sys.argv[1:]])
+        rows = [
+            {
+                "mode": name,
+                "forward_ms": fwd,
+                "fwd_bwd_ms": fwd_bwd,
+                "mpairs": n_pairs / 1e6,
+                "mpairs_per_s_forward": n_pairs / fwd * 1e-3,
+                "mpairs_per_s_fwd_bwd": n_pairs / fwd_bwd * 1e-3,
+            }
+            for name, (fwd, fwd_bwd, n_pairs) in results.items()
+        ]
+        report = {
+            "command": command,
+            "gaussians": args.n,
+            "size": [width, height],
+            "channels": args.channels,
+            "intersections_per_tile": n_isect / bins.n_tiles,
+            "threads": threads,
+            "matmul_gflops": [gflops_start, gflops_end],
+            "rows": rows,
+        }
+        table = "\n".join(
+            [
+                f"# GoF vs EWA rasterize-to-pixels ({args.n} Gaussians, {width}x{height}, "
+                f"C={args.channels}, {threads} thread(s))",
+                "",
+                f"Command: `{command}`; float32 matmul {gflops_start:.0f} / {gflops_end:.0f} "
+                "GFLOP/s (start / end); best of the interleaved repetitions.",
+                "",
+                "| mode | forward ms | fwd+bwd ms | M pairs | M pairs/s fwd | M pairs/s fwd+bwd |",
+                "| --- | --- | --- | --- | --- | --- |",
+                *[
+                    f"| {r['mode']} | {r['forward_ms']:.1f} | {r['fwd_bwd_ms']:.1f} | "
+                    f"{r['mpairs']:.2f} | {r['mpairs_per_s_forward']:.1f} | "
+                    f"{r['mpairs_per_s_fwd_bwd']:.1f} |"
+                    for r in rows
+                ],
+                "",
+            ]
+        )
+        write_report(args.json, report, table)
 
 
 if __name__ == "__main__":

@@ -61,10 +61,10 @@ def job(layout: str, seed: int) -> dict:
 
     from gsffs.configs import apply_overrides
     from gsffs.data import load_scene
-    from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
-    from gsffs.localize.private_scene import PrivateScene, export_private
-    from gsffs.model.scene_file import load_scene_model
-    from gsffs.train.config import profile
+    from gsffs.localize.config import LOCALIZE_PROFILES
+    from gsffs.localize.pipeline import Localizer
+    from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+    from gsffs.train.config import TRAIN_PROFILES
     from gsffs.train.trainer import Trainer
 
     set_threads(1)
@@ -72,12 +72,12 @@ def job(layout: str, seed: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="gsffs_synref_") as tmp:
         root = Path(tmp)
         data = syn.make_scene(root / "data", **{**syn.PIPELINE_SCENE, "layout": layout})
-        cfg = apply_overrides(profile("cpu"), {**syn.PIPELINE_TRAINING, "seed": seed})
+        cfg = apply_overrides(TRAIN_PROFILES["cpu"], {**syn.PIPELINE_TRAINING, "seed": seed})
         scene = load_scene(data)
         t0 = time.perf_counter()
         Trainer(scene, cfg, root / "run").train(progress=False)
         train_s = time.perf_counter() - t0
-        model = load_scene_model(root / "run")
+        model = SceneModel.load(root / "run")
         export_private(model, root / "private.safetensors")
         private = PrivateScene.load(root / "private.safetensors")
         means = private.means.double().numpy()

@@ -72,12 +72,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 # ---- scene-info --------------------------------------------------------------------------
 
 
+def _add_format_option(p: argparse.ArgumentParser) -> None:
+    from gsffs.data import FORMATS
+
+    p.add_argument(
+        "--format",
+        default="auto",
+        choices=("auto", *FORMATS),
+        help="scene layout (default: auto, which detects it)",
+    )
+
+
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
     """--data / --format / --downscale, shared by every subcommand that reads a scene."""
     p.add_argument("--data", required=True, help="scene folder or file")
-    p.add_argument(
-        "--format", default="auto", help="auto, colmap, nerf, 7scenes or cambridge (default: auto)"
-    )
+    _add_format_option(p)
     p.add_argument(
         "--downscale", type=float, default=1.0, help="working resolution = native / F (default 1)"
     )
@@ -152,12 +161,17 @@ def _add_set_option(p: argparse.ArgumentParser, help_text: str) -> None:
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="scene folder or file")
-    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    _add_format_option(p)
     p.add_argument(
         "--out", required=True, help="run folder (created; holds everything the run makes)"
     )
+    from gsffs.train.config import TRAIN_PROFILES
+
     p.add_argument(
-        "--profile", default="cpu", choices=["cpu", "paper"], help="named config (default: cpu)"
+        "--profile",
+        default="cpu",
+        choices=list(TRAIN_PROFILES),
+        help=f"named config (default: cpu). {TRAIN_PROFILES.describe()}",
     )
     p.add_argument(
         "--stage",
@@ -182,9 +196,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 def resolve_train_config(args: argparse.Namespace):
     """Profile, then the YAML file, then --set, then --downscale: later wins."""
     from gsffs.configs import apply_overrides, load_yaml_overrides, parse_set_args
-    from gsffs.train.config import profile
+    from gsffs.train.config import TRAIN_PROFILES
 
-    cfg = profile(args.profile)
+    cfg = TRAIN_PROFILES[args.profile]
     if args.config:
         cfg = apply_overrides(cfg, load_yaml_overrides(args.config))
     cfg = apply_overrides(cfg, parse_set_args(args.overrides))
@@ -221,7 +235,7 @@ def train(args: argparse.Namespace) -> int:
 def _model_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
     p.add_argument("--data", required=True, help="scene folder or file")
-    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    _add_format_option(p)
     p.add_argument("--split", default="query", help="which split (default: query)")
     p.add_argument(
         "--downscale", type=float, default=None, help="working resolution (default: the model's)"
@@ -231,12 +245,10 @@ def _model_data_arguments(p: argparse.ArgumentParser) -> None:
 def _load_model_and_scene(args: argparse.Namespace):
     from gsffs.data import load_scene
     from gsffs.errors import InputError
-    from gsffs.model.scene_file import load_scene_model
+    from gsffs.model.scene_file import SceneModel
 
-    model = load_scene_model(args.model)
-    downscale = args.downscale
-    if downscale is None:
-        downscale = float(model.meta.get("config", {}).get("image_downscale", 1.0))
+    model = SceneModel.load(args.model)
+    downscale = model.downscale if args.downscale is None else args.downscale
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     indices = scene.split(args.split)
     if not indices:
@@ -291,7 +303,7 @@ def _evaluate_arguments(p: argparse.ArgumentParser) -> None:
         "--poses", required=True, help="estimated poses (hloc format: name qw qx qy qz tx ty tz)"
     )
     p.add_argument("--data", required=True, help="scene with the ground-truth poses")
-    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    _add_format_option(p)
     p.add_argument("--split", default="query", help="which split is evaluated (default: query)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the full report as JSON")
     p.add_argument("--plot", default=None, metavar="PNG", help="write cumulative error curves")
@@ -340,15 +352,17 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
         "--model", required=True, help="run folder, scene.safetensors, or a private scene"
     )
     p.add_argument("--data", required=True, help="scene with the query (and mapping) images")
-    p.add_argument("--format", default="auto", help="scene format (default: auto)")
+    _add_format_option(p)
     p.add_argument("--split", default="query", help="queries: the images of this split")
     p.add_argument("--images", default=None, metavar="LIST", help="or: a file of image names")
-    p.add_argument("--mode", default="feature", choices=["feature", "privacy", "photometric"])
+    from gsffs.localize.config import LOCALIZE_PROFILES, MODES
+
+    p.add_argument("--mode", default="feature", choices=MODES)
     p.add_argument(
         "--profile",
         default="cpu",
-        choices=["cpu", "7scenes", "cambridge", "indoor6"],
-        help="refinement steps and learning rates (default: cpu)",
+        choices=list(LOCALIZE_PROFILES),
+        help=f"refinement steps and learning rates (default: cpu). {LOCALIZE_PROFILES.describe()}",
     )
     _add_set_option(p, "override a refinement setting, e.g. --set fine_steps=200")
     init = p.add_mutually_exclusive_group()
@@ -395,26 +409,16 @@ def localize(args: argparse.Namespace) -> int:
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.data import load_scene
     from gsffs.geometry import read_poses, write_poses
-    from gsffs.localize.pipeline import (
-        LOCALIZE_PROFILES,
-        Localizer,
-        initial_poses,
-        localize_queries,
-        resolve_model,
-    )
-    from gsffs.localize.private_scene import PrivateScene
+    from gsffs.localize.config import LOCALIZE_PROFILES
+    from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.localize.retrieval import read_pairs
+    from gsffs.model.scene_file import load_model
 
-    model = resolve_model(args.model)
-    downscale = args.downscale
-    if downscale is None:
-        meta = {} if isinstance(model, PrivateScene) else model.meta
-        downscale = float(meta.get("config", {}).get("image_downscale", 1.0))
+    model = load_model(args.model)
+    downscale = model.downscale if args.downscale is None else args.downscale
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     queries = _query_indices(scene, args)
-    cfg = apply_overrides(
-        dataclasses.replace(LOCALIZE_PROFILES[args.profile]), parse_set_args(args.overrides)
-    )
+    cfg = apply_overrides(LOCALIZE_PROFILES[args.profile], parse_set_args(args.overrides))
     localizer = Localizer(model, scene, args.mode, cfg)
     pairs = init = None
     if args.pairs:
@@ -468,10 +472,9 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     _export_private_arguments,
 )
 def export_private_cmd(args: argparse.Namespace) -> int:
-    from gsffs.localize.private_scene import export_private
-    from gsffs.model.scene_file import load_scene_model
+    from gsffs.model.scene_file import SceneModel, export_private
 
-    report = export_private(load_scene_model(args.model), args.out)
+    report = export_private(SceneModel.load(args.model), args.out)
     mib = 1024 * 1024
     print(
         f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "
@@ -503,8 +506,13 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
         "its views are split into two disjoint parts by camera position)",
     )
     p.add_argument("--out", required=True, help="output folder (report, examples, weights)")
+    from gsffs.audit.config import AUDIT_PROFILES
+
     p.add_argument(
-        "--profile", default="default", choices=["default", "tiny"], help="named audit config"
+        "--profile",
+        default="default",
+        choices=list(AUDIT_PROFILES),
+        help=f"named audit config. {AUDIT_PROFILES.describe()}",
     )
     _add_set_option(p, "override an audit setting, e.g. --set iterations=2000")
     p.add_argument("--quiet", action="store_true")
@@ -518,12 +526,13 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
 def privacy_audit(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from gsffs.audit import audit_profile, run_audit
+    from gsffs.audit.config import AUDIT_PROFILES
     from gsffs.audit.family import build_family
+    from gsffs.audit.protocol import run_audit
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.errors import InputError
 
-    cfg = apply_overrides(audit_profile(args.profile), parse_set_args(args.overrides))
+    cfg = apply_overrides(AUDIT_PROFILES[args.profile], parse_set_args(args.overrides))
     train, evaluate = list(args.train_scenes), args.eval_scene
     if evaluate is None and train:
         raise InputError("--train-scenes needs --eval-scene (the held-out run)")

@@ -1,6 +1,8 @@
-"""Typed dataclass configs: to/from dicts, YAML files and dotted command-line overrides.
+"""Typed dataclass configs: named profiles, to/from dicts, YAML files and dotted overrides.
 
-A config is a (nested) dataclass. ``apply_overrides(cfg, {"geometry.iterations": "300"})``
+A config is a (nested) dataclass. Each kind of config (training, localization, the privacy
+audit, the generated rooms) keeps its named variants in one :class:`Profiles` registry; the
+CLI reads the names from there. ``apply_overrides(cfg, {"geometry.iterations": "300"})``
 returns a copy with the field changed and the string coerced to the field's type; an
 unknown key or a value of the wrong type raises ``InputError`` naming the key.
 """
@@ -10,12 +12,53 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 from gsffs.errors import InputError
 
 T = TypeVar("T")
+
+
+class Profiles(Generic[T]):
+    """Named configs of one kind: ``PROFILES["cpu"]`` builds a fresh config every time (so a
+    caller may change it), ``list(PROFILES)`` are the names, in registration order.
+
+    Register a builder with ``@PROFILES.register("name", "one line on what it is for")``.
+    """
+
+    def __init__(self, what: str) -> None:
+        self.what = what  # "training profile", "localization profile", ...
+        self._builders: dict[str, Callable[[], T]] = {}
+        self._docs: dict[str, str] = {}
+
+    def register(self, name: str, doc: str) -> Callable[[Callable[[], T]], Callable[[], T]]:
+        def add(builder: Callable[[], T]) -> Callable[[], T]:
+            if name in self._builders:
+                raise ValueError(f"{self.what} {name!r} is registered twice")
+            self._builders[name], self._docs[name] = builder, doc
+            return builder
+
+        return add
+
+    def __getitem__(self, name: str) -> T:
+        if name not in self._builders:
+            raise InputError(f"unknown {self.what} {name!r}; choose one of {list(self)}")
+        return self._builders[name]()
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._builders
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._builders)
+
+    def __len__(self) -> int:
+        return len(self._builders)
+
+    def describe(self) -> str:
+        """One line per profile, ``name: what it is for`` (for help texts)."""
+        return "; ".join(f"{name}: {doc}" for name, doc in self._docs.items())
 
 
 def to_dict(cfg: Any) -> dict:

@@ -16,82 +16,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from gsffs.atomic import write_json_atomic, write_text_atomic
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.data.synthetic_room import RoomConfig, generate_room
+from gsffs.data.synthetic_room import ROOMS, generate_room
 from gsffs.geometry import write_poses
+from gsffs.localize.config import LOCALIZE_PROFILES
 from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
-from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer, initial_poses, localize_queries
-from gsffs.localize.private_scene import PrivateScene, export_private
-from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import scaled_profile
+from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.nvs import render_split
 from gsffs.train.trainer import Trainer
 
 
-@dataclass(frozen=True)
-class DemoPlan:
-    room: RoomConfig
-    geometry_iterations: int  # the schedule of the paper in proportion (scaled_profile)
-    total_iterations: int
-    train: dict  # overrides of that profile
-    localize: dict  # overrides of the cpu localization profile
-
-
-FULL = DemoPlan(
-    RoomConfig(width=160, height=120, n_views=48),
-    1000,
-    1500,
-    {
-        # Short schedules: densify every 100 iterations and skip opacity resets (at this
-        # length a reset has no time to recover; measured: it collapses the scene).
-        "geometry.render_mode": "ewa",
-        "geometry.downscale_until": 250,
-        "geometry.densify_from": 100,
-        "geometry.densify_interval": 100,
-        "geometry.densify_interval_late": 100,
-        "geometry.densify_until": 800,
-        "geometry.opacity_reset_interval": 100_000,
-        "geometry.sh_degree_interval": 200,
-        "geometry.densify.max_gaussians": 25_000,
-        "features.coarse_resolution": 128,
-        "features.fine_resolution": 256,
-        "checkpoint_interval": 250,
-        "preview_interval": 500,
-    },
-    {},
-)
-QUICK = DemoPlan(
-    RoomConfig(width=96, height=72, n_views=32),
-    300,
-    420,
-    {
-        "geometry.render_mode": "ewa",
-        "geometry.downscale_until": 100,
-        "geometry.densify_from": 50,
-        "geometry.densify_interval": 50,
-        "geometry.densify_interval_late": 50,
-        "geometry.densify_until": 250,
-        "geometry.opacity_reset_interval": 100_000,
-        "geometry.sh_degree_interval": 100,
-        "geometry.densify.max_gaussians": 12_000,
-        "features.coarse_resolution": 64,
-        "features.fine_resolution": 128,
-        "features.num_pairs": 512,
-        "checkpoint_interval": 200,
-        "preview_interval": 0,
-    },
-    {},
-)
-
-
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True) -> dict:
     """Run the demo into ``out``; returns the results (also written to out/results.json)."""
-    plan = QUICK if quick else FULL
+    size = "quick" if quick else "full"
     out = Path(out)
     t_start = time.perf_counter()
     say = print if progress else (lambda *a, **k: None)
@@ -99,17 +42,16 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     scene_dir = out / "scene"
     if not (scene_dir / "transforms.json").is_file():
         say(f"[demo] 1/5 generating the room scene -> {scene_dir}")
-        generate_room(scene_dir, dataclasses.replace(plan.room, seed=seed), progress=progress)
+        generate_room(scene_dir, dataclasses.replace(ROOMS[size], seed=seed), progress=progress)
     scene = load_scene(scene_dir)
 
     say("[demo] 2/5 training (geometry phase, then the joint feature phase)")
-    cfg = scaled_profile(plan.geometry_iterations, plan.total_iterations)
-    cfg = apply_overrides(cfg, {**plan.train, "seed": seed})
+    cfg = apply_overrides(TRAIN_PROFILES[f"room-{size}"], {"seed": seed})
     run_dir = out / "run"
     t0 = time.perf_counter()
     Trainer(scene, cfg, run_dir).train(resume=True, progress=progress)
     train_s = time.perf_counter() - t0
-    model = load_scene_model(run_dir)
+    model = SceneModel.load(run_dir)
 
     say("[demo] 3/5 exporting the private scene")
     private_path = out / "private_scene.safetensors"
@@ -118,7 +60,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     say("[demo] 4/5 localizing the queries (retrieval, then refinement)")
     queries = scene.split("query")
-    loc_cfg = apply_overrides(dataclasses.replace(LOCALIZE_PROFILES["cpu"]), plan.localize)
+    loc_cfg = LOCALIZE_PROFILES["cpu"]
     truth = {scene.names[i]: scene.w2c[i] for i in queries}
     distance = scene.scale_facts()["median_camera_distance"]
     reports, timings = {}, {}

@@ -12,17 +12,11 @@ from PIL import Image
 from synthetic import make_scene
 from test_train_features import GEOMETRY, _cfg
 
-from gsffs.audit import (
-    INPUT_KINDS,
-    UNetInverter,
-    audit_private_file,
-    audit_profile,
-    load_inverter,
-    run_audit,
-    save_inverter,
-    split_views,
-    train_inverter,
-)
+from gsffs.audit.config import AUDIT_PROFILES, INPUT_KINDS
+from gsffs.audit.inputs import split_views
+from gsffs.audit.inverter import UNetInverter, load_inverter, save_inverter, train_inverter
+from gsffs.audit.protocol import run_audit
+from gsffs.audit.storage import audit_private_file
 from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.cli import main
 from gsffs.configs import apply_overrides
@@ -30,8 +24,7 @@ from gsffs.data import load_scene
 from gsffs.data.synthetic_room import trajectory
 from gsffs.errors import InputError
 from gsffs.geometry import camera_center
-from gsffs.localize.private_scene import export_private
-from gsffs.model.scene_file import load_scene_model
+from gsffs.model.scene_file import SceneModel, export_private
 from gsffs.train.trainer import Trainer
 
 torch.set_num_threads(1)
@@ -52,7 +45,7 @@ def runs(tmp_path_factory):
 
 
 def _tiny_cfg(**extra):
-    return apply_overrides(audit_profile("tiny"), {"iterations": 6, "n_threads": 1, **extra})
+    return apply_overrides(AUDIT_PROFILES["tiny"], {"iterations": 6, "n_threads": 1, **extra})
 
 
 # ---- the inverter ----------------------------------------------------------------------------
@@ -116,7 +109,7 @@ def test_split_of_a_loop_is_disjoint_and_leaves_a_gap():
 
 
 def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
-    model = load_scene_model(runs[0])
+    model = SceneModel.load(runs[0])
     path = tmp_path / "private.safetensors"
     export_private(model, path)
     clean = audit_private_file(path)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gsffs.data import load_scene
-from gsffs.data.triangulate import CACHE_NAME, SfmOptions, _cache_key, ensure_points
+from gsffs.data.triangulate import CACHE_NAME, SfmOptions, cache_key, ensure_points
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -49,8 +49,8 @@ def test_fox_points_and_cache(fox_dir: Path, tmp_path: Path) -> None:
     assert ensure_points(out, tmp_path) is out
     moved = dataclasses.replace(scene, w2c=scene.w2c + 0)
     moved.w2c[subset[0], 0, 3] += 0.01
-    assert _cache_key(moved, subset, SfmOptions()) != _cache_key(scene, subset, SfmOptions())
-    assert _cache_key(scene, subset, SfmOptions(max_size=320)) != _cache_key(
+    assert cache_key(moved, subset, SfmOptions()) != cache_key(scene, subset, SfmOptions())
+    assert cache_key(scene, subset, SfmOptions(max_size=320)) != cache_key(
         scene, subset, SfmOptions()
     )
 

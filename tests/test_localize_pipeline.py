@@ -13,10 +13,10 @@ from synthetic import PIPELINE_SCENE, PIPELINE_TRAINING, make_scene, perturb_pos
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.errors import InputError
-from gsffs.localize.pipeline import LOCALIZE_PROFILES, Localizer
-from gsffs.localize.private_scene import PrivateScene, export_private
-from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import profile
+from gsffs.localize.config import LOCALIZE_PROFILES
+from gsffs.localize.pipeline import Localizer
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
 # The scene (synthetic.PIPELINE_SCENE) has depth structure: a back wall and clumps in front
@@ -44,10 +44,10 @@ def one_numba_thread():
 def trained(tmp_path_factory, one_numba_thread):
     root = tmp_path_factory.mktemp("pipeline")
     data = make_scene(root / "data", **PIPELINE_SCENE)
-    cfg = apply_overrides(profile("cpu"), PIPELINE_TRAINING)
+    cfg = apply_overrides(TRAIN_PROFILES["cpu"], PIPELINE_TRAINING)
     scene = load_scene(data)
     Trainer(scene, cfg, root / "run").train(progress=False)
-    model = load_scene_model(root / "run")
+    model = SceneModel.load(root / "run")
     export_private(model, root / "private.safetensors")
     return scene, model, PrivateScene.load(root / "private.safetensors")
 

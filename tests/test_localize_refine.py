@@ -12,8 +12,8 @@ from gsffs.data import load_scene
 from gsffs.geometry import camera_center, rotation_error_deg, translation_error
 from gsffs.localize.objectives import photometric_objective
 from gsffs.localize.refine import Level, refine_pose, scene_bounds
-from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import profile
+from gsffs.model.scene_file import SceneModel
+from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
 
@@ -22,7 +22,7 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("refine")
     data = make_scene(root / "data", n_views=12)
     cfg = apply_overrides(
-        profile("cpu"),
+        TRAIN_PROFILES["cpu"],
         {
             **SHORT_GEOMETRY,
             "geometry.iterations": 200,
@@ -31,7 +31,7 @@ def trained(tmp_path_factory):
     )
     scene = load_scene(data)
     Trainer(scene, cfg, root / "run").train(progress=False)
-    return scene, load_scene_model(root / "run")
+    return scene, SceneModel.load(root / "run")
 
 
 # (optimizer, steps, lr): Adam as in the paper; L-BFGS (the cpu profile's) in fewer iterations
@@ -48,7 +48,7 @@ def test_photometric_refinement_reduces_pose_error(trained, optimizer, steps, lr
         init = perturb_pose(gt, deg=3.0, shift=0.05 * dist, seed=k)
         image = torch.from_numpy(scene.load_image(i))
         center = torch.as_tensor(-init[:3, :3].T @ init[:3, 3], dtype=torch.float32)
-        obj = photometric_objective(model, image, scene.cameras[i], center)
+        obj = photometric_objective(model.splats(), model.colors(center), image, scene.cameras[i])
         res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, bounds, optimizer=optimizer)
         r0, r1 = rotation_error_deg(init, gt), rotation_error_deg(res.w2c, gt)
         t0, t1 = translation_error(init, gt), translation_error(res.w2c, gt)
@@ -100,7 +100,8 @@ def test_a_start_outside_the_bounds_is_still_refined(trained, optimizer):
     center = camera_center(init)
     beside = (center + 0.1 * dist, center + 0.2 * dist)  # a box that misses the start
     image = torch.from_numpy(scene.load_image(i))
-    obj = photometric_objective(model, image, scene.cameras[i], torch.as_tensor(center).float())
+    colors = model.colors(torch.as_tensor(center).float())
+    obj = photometric_objective(model.splats(), colors, image, scene.cameras[i])
     steps, lr = {"adam": (150, 0.5), "lbfgs": (40, 1.0)}[optimizer]
     res = refine_pose(init, [Level("rgb", obj, steps, lr)], dist, beside, optimizer=optimizer)
     assert res.levels[0]["steps"] > 5, res.levels

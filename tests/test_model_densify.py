@@ -1,10 +1,17 @@
-"""Densification: clone / split / prune decisions, Adam state surgery, the Gaussian cap."""
+"""Densification: clone / split / prune decisions, Adam state surgery, the Gaussian cap, and
+the strategy's schedule (when it densifies, resets opacities, asks for a new 3D filter)."""
 
 from __future__ import annotations
 
 import torch
 
-from gsffs.model.densify import DensifyConfig, DensifyStats, densify_and_prune, reset_opacity
+from gsffs.model.densify import (
+    DensifyConfig,
+    DensifyStats,
+    DensifyStrategy,
+    densify_and_prune,
+    reset_opacity,
+)
 from gsffs.model.gaussians import GaussianModel
 
 
@@ -86,3 +93,49 @@ def test_opacity_reset():
     reset_opacity(model, opt, 0.01)
     assert torch.all(model.opacities <= 0.01 + 1e-6)
     assert torch.all(opt.state[model.opacity_logits]["exp_avg"] == 0)
+
+
+class _Render:
+    """What the strategy reads of a RenderOutput: view-space gradients, radii, image size."""
+
+    def __init__(self, n: int) -> None:
+        self.radii, self.width, self.height = torch.full((n,), 3), 2, 2
+        self.grad = torch.full((n, 2), 1e-7)  # below the threshold: nothing is densified
+
+    def means2d_grad(self) -> torch.Tensor:
+        return self.grad
+
+
+def test_strategy_schedule_and_state():
+    model = _model(5, 0.001)
+    schedule = dict(
+        densify_from=2,
+        densify_until=10,
+        densify_interval=2,
+        densify_interval_late=3,
+        densify_late_from=6,
+        opacity_reset_interval=5,
+    )
+    strategy = DensifyStrategy(
+        DensifyConfig(use_abs_grad=False), extent=1.0, filter_interval=4, **schedule
+    )
+    strategy.initialize_state(len(model))
+    densified, resets, refreshes, counts = [], [], [], []
+    for step in range(14):
+        done = strategy.step_post_backward(model, None, step, _Render(len(model)))
+        it1 = step + 1
+        densified += [it1] if done.densified else []
+        resets += [it1] if done.opacity_reset else []
+        refreshes += [it1] if done.refresh_filter else []
+        counts.append(float(strategy.stats.count[0]))
+        assert (done.old_means is not None) == done.densified
+    assert densified == [2, 4, 6, 9]  # every 2 until 6, then every 3, until 10
+    assert resets == [5]
+    assert refreshes == [2, 4, 6, 9, 12]  # after each densification, then every 4
+    # Statistics restart at each densification and stop accumulating at densify_until.
+    assert counts == [1, 0, 1, 0, 1, 0, 1, 2, 0, 1, 1, 1, 1, 1]
+    assert torch.all(model.opacities <= 0.01 + 1e-6)  # the reset at 5
+    again = DensifyStrategy(DensifyConfig(), extent=1.0, **schedule)
+    again.load_state_tensors(strategy.state_tensors())
+    for name, value in strategy.state_tensors().items():
+        assert torch.equal(again.state_tensors()[name], value), name

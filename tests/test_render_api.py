@@ -12,13 +12,15 @@ import torch
 from gsffs.errors import InputError
 from gsffs.geometry import (
     PinholeCamera,
+    left_update,
     make_transform,
     rotation_error_deg,
     se3_exp,
     so3_exp,
     translation_error,
 )
-from gsffs.render import PoseParameter, RenderOutput, rasterize, render_at_twist
+from gsffs.localize.refine import PoseParameter
+from gsffs.render import RenderOutput, rasterize
 
 CAM = PinholeCamera(fx=90.0, fy=85.0, cx=43.7, cy=27.1, width=80, height=60)  # off center
 
@@ -88,7 +90,7 @@ def test_numba_matches_reference_gradients_float32():
     for backend in ("numba", "reference"):
         leaves = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac, ch)]
         xi = torch.zeros(6, requires_grad=True)
-        out = render_at_twist(xi, viewmat, *leaves, CAM, backend=backend)
+        out = rasterize(*leaves, left_update(xi, viewmat), CAM, backend=backend)
         loss = (out.render * w).sum() + out.alpha.sum() + 0.1 * out.depth.sum()
         loss.backward()
         grads[backend] = [x.grad for x in leaves] + [xi.grad, out.means2d.grad]
@@ -141,9 +143,8 @@ def test_gradcheck_full_pipeline(backend, mode):
         )
 
     def f(means, quats, scales, opac, ch, xi):
-        out = render_at_twist(
-            xi, viewmat, means, quats, scales, opac, ch, GC_CAM, backend=backend, **kw
-        )
+        pose = left_update(xi, viewmat)
+        out = rasterize(means, quats, scales, opac, ch, pose, GC_CAM, backend=backend, **kw)
         # Random projections of every output keep gradcheck to a few backward passes.
         return torch.stack(
             [(out.render * wr).sum(), (out.alpha * wa).sum(), (out.depth * wd).sum(),
@@ -273,7 +274,8 @@ def test_empty_scene_renders_background():
     ]
     for backend in ("numba", "reference"):
         xi = torch.zeros(6, requires_grad=True)
-        out = render_at_twist(xi, torch.eye(4), *empty, CAM, background=bg, backend=backend)
+        pose = left_update(xi, torch.eye(4))
+        out = rasterize(*empty, pose, CAM, background=bg, backend=backend)
         assert isinstance(out, RenderOutput)
         assert out.render.shape == (CAM.height, CAM.width, n_ch)
         assert torch.equal(out.render, bg.expand_as(out.render))
@@ -372,7 +374,7 @@ def test_bad_arguments_other_than_tensors():
     with pytest.raises(InputError, match="tile_size: expected a positive int"):
         rasterize(camera=CAM, tile_size=0, **kw)
     with pytest.raises(InputError, match="xi: expected a \\[6\\] tensor"):
-        render_at_twist(torch.zeros(3), camera=CAM, **kw)
+        left_update(torch.zeros(3), kw["viewmat"])
 
 
 def test_numpy_viewmat_is_accepted():
@@ -415,7 +417,7 @@ def test_gsplat_missing_gives_a_clear_error():
         pass
     else:
         pytest.skip("gsplat is installed here; the missing-package message cannot be tested")
-    from gsffs.render.gsplat_backend import _import_gsplat
+    from gsffs.render.gsplat_backend import import_gsplat
 
     with pytest.raises(ImportError, match="pip install 'gsffs\\[cuda\\]'"):
-        _import_gsplat()
+        import_gsplat()

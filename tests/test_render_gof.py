@@ -10,16 +10,8 @@ import torch
 from gsffs.geometry.se3 import se3_exp
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import bin_gaussians, project_gaussians, rasterize
-from gsffs.render.gof import (
-    GOF_FAR,
-    GOF_NEAR,
-    _ray_bounds,
-    gof_ray_params,
-    pixel_rays,
-    rasterize_gof,
-    rasterize_gof_reference,
-    render_gof,
-)
+from gsffs.render.gof import gof_ray_params, rasterize_gof, ray_bounds
+from gsffs.render.reference import GOF_FAR, GOF_NEAR, pixel_rays, rasterize_gof_reference
 
 FIELDS = ("render", "alpha", "depth", "median_depth", "normal", "distortion")
 
@@ -52,6 +44,18 @@ def _bins(means, quats, scales, opac, viewmat, cam=CAM):
         proj = project_gaussians(means, quats, scales, opac, viewmat, fx, fy, cx, cy, w, h,
                                  near=GOF_NEAR)  # fmt: skip
         return bin_gaussians(proj.means2d, proj.radii, proj.depths, w, h)
+
+
+def _gof(means, quats, scales, opac, channels, viewmat, cam=CAM, backend="numba", **kw):
+    """The GoF pixel stage on the EWA bins (16-px tiles) through the host glue directly: the
+    ray parameters' own center rays (``rasterize(mode="gof")`` takes them from the 2D means,
+    tested at the end). ``kw`` go to the rasterizer (background, stats)."""
+    fx, fy, cx, cy = cam[:4]
+    bins = _bins(means, quats, scales, opac, viewmat, cam)
+    params = gof_ray_params(means, quats, scales, viewmat)
+    if backend == "reference":
+        return rasterize_gof_reference(params, opac, channels, bins, fx, fy, cx, cy, **kw)
+    return rasterize_gof(params, opac, channels, bins, fx, fy, cx, cy, **kw)
 
 
 def _assert_maps_close(a, b, tol=1e-5):
@@ -109,8 +113,8 @@ def test_kernels_match_reference_float32(with_bg):
     bg = torch.rand(5) if with_bg else None
     stats: dict = {}
     kw = dict(background=bg)
-    out = render_gof(means, quats, scales, opac, channels, viewmat, *CAM, **kw, stats=stats)
-    ref = render_gof(means, quats, scales, opac, channels, viewmat, *CAM, **kw, backend="reference")
+    out = _gof(means, quats, scales, opac, channels, viewmat, CAM, **kw, stats=stats)
+    ref = _gof(means, quats, scales, opac, channels, viewmat, CAM, **kw, backend="reference")
     _assert_maps_close(out, ref)
     assert (out.median_ids == ref.median_ids).float().mean() > 0.999
     assert stats["pairs"] > 0
@@ -122,7 +126,7 @@ def test_bounds_hold_every_visible_ray():
     means, quats, scales, opac, _ = (x.float() for x in make_scene(400, 1, seed=3))
     fx, fy, cx, cy, w, h = CAM
     params = gof_ray_params(means, quats, scales, torch.eye(4))
-    box = torch.from_numpy(_ray_bounds(params, opac, 0.0, 0.0))
+    box = torch.from_numpy(ray_bounds(params, opac, 0.0, 0.0))
     rays_x, rays_y = pixel_rays(w, h, fx, fy, cx, cy, torch.float32)
     ry, rx = torch.meshgrid(rays_y, rays_x, indexing="ij")
     rx, ry = rx.reshape(-1, 1), ry.reshape(-1, 1)
@@ -139,14 +143,13 @@ def test_bounds_hold_every_visible_ray():
 
 def _pose_function(scene, bins, bg, dtype, backend="numba"):
     """(means, quats, scales, opac, channels, xi) -> all differentiable maps, fixed bins."""
-    offs, ids = bins
-    fx, fy, cx, cy, w, h = CAM
+    fx, fy, cx, cy = CAM[:4]
     fn = rasterize_gof if backend == "numba" else rasterize_gof_reference
 
     def f(means, quats, scales, opac, channels, xi):
         viewmat = se3_exp(xi) @ torch.eye(4, dtype=dtype)
         params = gof_ray_params(means, quats, scales, viewmat)
-        out = fn(params, opac, channels, offs, ids, w, h, fx, fy, cx, cy, background=bg)
+        out = fn(params, opac, channels, bins, fx, fy, cx, cy, background=bg)
         return tuple(getattr(out, k) for k in FIELDS)
 
     return f
@@ -218,8 +221,8 @@ def test_flat_gaussian_head_on():
     z = 4.0
     mean = (0.3 * z / CAM[0], -0.2 * z / CAM[1], z)
     means, quats, scales, opac = _single(mean, (1, 0, 0, 0), (0.4, 0.3, 1e-6))
-    out = render_gof(means, quats, scales, opac, torch.ones(1, 1, dtype=torch.float64),
-                     torch.eye(4, dtype=torch.float64), *CAM)  # fmt: skip
+    out = _gof(means, quats, scales, opac, torch.ones(1, 1, dtype=torch.float64),
+               torch.eye(4, dtype=torch.float64))  # fmt: skip
     x, y = _pixel_of(mean)
     assert out.alpha[y, x] > 0.85
     assert abs(float(out.depth[y, x]) - z) < 1e-6
@@ -235,8 +238,8 @@ def test_tilted_flat_gaussian_is_a_plane():
     quat = (math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0)  # about the camera x axis
     mean = (0.1, 0.05, 5.0)
     means, quats, scales, opac = _single(mean, quat, (0.8, 0.8, 1e-6))
-    out = render_gof(means, quats, scales, opac, torch.ones(1, 1, dtype=torch.float64),
-                     torch.eye(4, dtype=torch.float64), *CAM)  # fmt: skip
+    out = _gof(means, quats, scales, opac, torch.ones(1, 1, dtype=torch.float64),
+               torch.eye(4, dtype=torch.float64))  # fmt: skip
     plane_n = quat_to_matrix(quats)[0][:, 2]  # the flat axis
     plane_n = plane_n if plane_n[2] < 0 else -plane_n  # towards the camera
     fx, fy, cx, cy, w, h = CAM
@@ -258,8 +261,8 @@ def test_distortion_of_two_gaussians_on_one_ray():
     scales = torch.tensor([[0.3, 0.3, 1e-6]] * 2, dtype=torch.float64)
     opac = torch.tensor([0.5, 0.8], dtype=torch.float64)
     cam = (50.0, 50.0, 16.0, 16.0, 32, 32)
-    out = render_gof(means, quats, scales, opac, torch.ones(2, 1, dtype=torch.float64),
-                     torch.eye(4, dtype=torch.float64), *cam)  # fmt: skip
+    out = _gof(means, quats, scales, opac, torch.ones(2, 1, dtype=torch.float64),
+               torch.eye(4, dtype=torch.float64), cam)  # fmt: skip
     y = x = 15  # ray (-0.01, -0.01, 1): both surfels at their own z
     assert float(out.distortion[y, x]) > 0
     # 2DGS/GoF: w1 w2 (m1 - m2)^2 / alpha^2 with m = far (t - near) / ((far - near) t).
@@ -271,9 +274,9 @@ def test_distortion_of_two_gaussians_on_one_ray():
     m1, m2 = (GOF_FAR * (t - GOF_NEAR) / ((GOF_FAR - GOF_NEAR) * t) for t in (3.0, 6.0))
     expect = w1 * w2 * (m1 - m2) ** 2 / ((w1 + w2) ** 2 + 1e-7)
     assert abs(float(out.distortion[y, x]) - expect) < 1e-6 * expect
-    single = render_gof(means[:1], quats[:1], scales[:1], opac[:1],
-                        torch.ones(1, 1, dtype=torch.float64), torch.eye(4, dtype=torch.float64),
-                        *cam)  # fmt: skip
+    single = _gof(means[:1], quats[:1], scales[:1], opac[:1],
+                  torch.ones(1, 1, dtype=torch.float64), torch.eye(4, dtype=torch.float64),
+                  cam)  # fmt: skip
     assert float(single.distortion.abs().max()) < 1e-12
 
 
@@ -290,7 +293,7 @@ def test_small_far_gaussians_agree_with_ewa():
     opac = 0.2 + 0.6 * torch.rand(n, generator=g)
     colors = torch.rand(n, 3, generator=g)
     ewa = rasterize(means, quats, scales, opac, colors, torch.eye(4), cam, backend="numba")
-    gof = render_gof(means, quats, scales, opac, colors, torch.eye(4), *cam)
+    gof = _gof(means, quats, scales, opac, colors, torch.eye(4), cam)
     assert float(gof.alpha.max()) > 0.5
     assert float((ewa.alpha - gof.alpha).abs().max()) < 0.03
     assert float((ewa.render - gof.render).abs().max()) < 0.03
@@ -302,17 +305,14 @@ def test_nothing_visible_gives_background_and_zero_gradients():
     means[:, 2] = -3.0  # all behind the camera
     leaves = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac, channels)]
     bg = torch.tensor([0.2, 0.4])
-    out = render_gof(*leaves, torch.eye(4), *CAM, background=bg)
+    out = _gof(*leaves, torch.eye(4), background=bg)
     torch.testing.assert_close(out.render, bg.expand_as(out.render))
     assert float(out.alpha.detach().abs().max()) == 0.0
     sum(getattr(out, k).sum() for k in FIELDS).backward()
     assert all(float(x.grad.abs().max()) == 0.0 for x in leaves[3:])
 
 
-def test_public_rasterize_gof_mode_matches_render_gof_and_gives_view_space_gradients():
-    from gsffs.render import rasterize
-    from gsffs.render.gof import render_gof
-
+def test_public_rasterize_gof_mode_matches_the_host_glue_and_gives_view_space_gradients():
     g = torch.Generator().manual_seed(3)
     n = 200
     means = torch.randn(n, 3, generator=g) * 0.6 + torch.tensor([0.0, 0.0, 4.0])
@@ -323,7 +323,7 @@ def test_public_rasterize_gof_mode_matches_render_gof_and_gives_view_space_gradi
     ch = torch.rand(n, 4, generator=g)
     w2c = torch.eye(4)
     cam = (70.0, 72.0, 31.3, 22.8, 64, 48)
-    ref = render_gof(means, quats, scales, opac, ch, w2c, *cam)
+    ref = _gof(means, quats, scales, opac, ch, w2c, cam)
     m = means.clone().requires_grad_()
     out = rasterize(m, quats, scales, opac, ch, w2c, cam, mode="gof")
     # rasterize takes the center rays from the 2D means (float32 rounding of (f u + c - c) / f),

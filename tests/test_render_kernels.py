@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from gsffs.render.rasterize_pixels import count_pairs, rasterize_to_pixels
+from gsffs.render.binning import TileBins
+from gsffs.render.ewa import count_pairs, rasterize_to_pixels
 from gsffs.render.reference import (
     ALPHA_MAX,
     ALPHA_MIN,
@@ -139,9 +140,14 @@ def brute_force_pairs(scene):
     return total
 
 
+def _bins(scene):
+    keys = ("tile_offsets", "flatten_ids", "width", "height", "tile_size")
+    return TileBins(*(scene[k] for k in keys))
+
+
 def _args(scene):
-    keys = ("means2d", "conics", "opacities", "colors", "tile_offsets", "flatten_ids")
-    return [scene[k] for k in keys] + [scene["width"], scene["height"], scene["tile_size"]]
+    keys = ("means2d", "conics", "opacities", "colors")
+    return [scene[k] for k in keys] + [_bins(scene)]
 
 
 SHAPES = [(37, 29, 1), (48, 32, 3), (50, 45, 16), (33, 20, 50), (16, 16, 3)]
@@ -197,10 +203,7 @@ def _grads(fn, scene, bg, v_render, v_alpha):
     leaves = [
         scene[k].clone().requires_grad_(True) for k in ("means2d", "conics", "opacities", "colors")
     ] + [bg.clone().requires_grad_(True)]
-    args = leaves[:4] + [scene["tile_offsets"], scene["flatten_ids"]]
-    render, alpha, _ = fn(
-        *args, scene["width"], scene["height"], scene["tile_size"], background=leaves[4]
-    )
+    render, alpha, _ = fn(*leaves[:4], _bins(scene), background=leaves[4])
     ((render * v_render).sum() + (alpha * v_alpha).sum()).backward()
     return [x.grad for x in leaves]
 
@@ -249,10 +252,11 @@ def test_gradcheck_float64():
     bg = torch.tensor([0.2, -0.1, 0.5], dtype=torch.float64)
     offsets, ids = scene["tile_offsets"], scene["flatten_ids"]
     assert ids.numel() > 30
+    bins = TileBins(offsets, ids, 20, 18, 16)
 
     def fn(means2d, conics, opacities, colors, background):
         render, alpha, _ = rasterize_to_pixels(
-            means2d, conics, opacities, colors, offsets, ids, 20, 18, 16, background=background
+            means2d, conics, opacities, colors, bins, background=background
         )
         return render, alpha
 
@@ -275,9 +279,8 @@ def test_threads_give_identical_results():
             scene[k].clone().requires_grad_(True)
             for k in ("means2d", "conics", "opacities", "colors")
         ]
-        render, alpha, median = rasterize_to_pixels(
-            *leaves, scene["tile_offsets"], scene["flatten_ids"], 70, 50, n_threads=n_threads
-        )
+        bins = TileBins(scene["tile_offsets"], scene["flatten_ids"], 70, 50, 16)
+        render, alpha, median = rasterize_to_pixels(*leaves, bins, n_threads=n_threads)
         ((render * v_render).sum() + alpha.sum()).backward()
         results.append([render, alpha, median] + [x.grad for x in leaves])
     for a, b in zip(*results, strict=True):
@@ -317,31 +320,13 @@ def test_pair_count():
     scene = make_scene(200, 37, 29, 3, seed=6)
     stats = {}
     leaves = [scene[k].clone().requires_grad_(True) for k in ("means2d", "colors")]
+    bins = TileBins(scene["tile_offsets"], scene["flatten_ids"], 37, 29, 16)
     render, _, _ = rasterize_to_pixels(
-        leaves[0],
-        scene["conics"],
-        scene["opacities"],
-        leaves[1],
-        scene["tile_offsets"],
-        scene["flatten_ids"],
-        37,
-        29,
-        stats=stats,
+        leaves[0], scene["conics"], scene["opacities"], leaves[1], bins, stats=stats
     )
     expected = brute_force_pairs(scene)
     assert stats["pairs"] == expected
-    assert (
-        count_pairs(
-            scene["means2d"],
-            scene["conics"],
-            scene["opacities"],
-            scene["tile_offsets"],
-            scene["flatten_ids"],
-            37,
-            29,
-        )
-        == expected
-    )
+    assert count_pairs(scene["means2d"], scene["conics"], scene["opacities"], bins) == expected
     render.sum().backward()
     assert 0 < stats["pairs_backward"] <= expected
 
@@ -358,8 +343,9 @@ def test_empty(n):
     offsets = torch.zeros(tiles + 1, dtype=torch.int64)  # M = 0: no tile lists anything
     ids = torch.zeros(0, dtype=torch.int32)
     stats = {}
+    bins = TileBins(offsets, ids, width, height, 16)
     render, alpha, median = rasterize_to_pixels(
-        means, conics, opac, colors, offsets, ids, width, height, background=bg, stats=stats
+        means, conics, opac, colors, bins, background=bg, stats=stats
     )
     assert torch.equal(render, bg.detach().expand(height, width, n_ch))
     assert torch.equal(alpha, torch.zeros(height, width))

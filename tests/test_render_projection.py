@@ -213,7 +213,9 @@ def test_binning_matches_brute_force(size):
     radii[::7] = 0
     depths = torch.rand(n, generator=g) * 10
     depths[5] = depths[6]  # a tie: index order decides
-    offsets, flat = bin_gaussians(means2d, radii, depths, width, height)
+    bins = bin_gaussians(means2d, radii, depths, width, height)
+    offsets, flat = bins.tile_offsets, bins.flatten_ids
+    assert (bins.width, bins.height, bins.tile_size) == (width, height, 16)
     want_off, want_flat = _bin_brute_force(means2d, radii, depths, width, height)
     assert offsets.dtype == torch.int64 and flat.dtype == torch.int32
     assert offsets.tolist() == want_off
@@ -221,7 +223,8 @@ def test_binning_matches_brute_force(size):
 
 
 def test_binning_empty():
-    offsets, flat = bin_gaussians(
+    bins = bin_gaussians(
         torch.zeros(0, 2), torch.zeros(0, dtype=torch.int32), torch.zeros(0), 40, 30
     )
+    offsets, flat = bins.tile_offsets, bins.flatten_ids
     assert offsets.tolist() == [0] * (3 * 2 + 1) and flat.numel() == 0

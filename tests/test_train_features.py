@@ -12,9 +12,8 @@ from synthetic import make_scene
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.localize.private_scene import PrivateScene, export_private
-from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import profile
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
 GEOMETRY = 40
@@ -39,7 +38,7 @@ def _cfg(total: int, **extra):
         "features.num_classes": 6,
         "features.num_pairs": 128,
     }
-    return apply_overrides(profile("cpu"), {**base, **extra})
+    return apply_overrides(TRAIN_PROFILES["cpu"], {**base, **extra})
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +91,7 @@ def test_joint_phase_trains_checkpoints_resumes_and_exports(scene_and_geometry, 
         pb = resumed.features.prototypes[lv].features
         assert torch.allclose(pa, pb, atol=1e-3), lv
     # The model file holds the feature field; the private export holds none of it.
-    model = load_scene_model(tmp_path / "a")
+    model = SceneModel.load(tmp_path / "a")
     assert model.features is not None and model.meta["has_features"]
     report = export_private(model, tmp_path / "private.safetensors")
     assert report["private_scene_bytes"] < report["full_scene_bytes"]

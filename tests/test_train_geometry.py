@@ -9,8 +9,8 @@ from synthetic import make_scene
 
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.model.scene_file import load_scene_model
-from gsffs.train.config import profile
+from gsffs.model.scene_file import SceneModel
+from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.nvs import evaluate_nvs
 from gsffs.train.trainer import Trainer, TrainingError
 
@@ -38,7 +38,7 @@ def _cfg(iterations: int, **extra):
         "n_threads": 1,
         **extra,
     }
-    return apply_overrides(profile("cpu"), overrides)
+    return apply_overrides(TRAIN_PROFILES["cpu"], overrides)
 
 
 def test_training_improves_novel_views_and_writes_outputs(synth_dir, tmp_path):
@@ -51,7 +51,7 @@ def test_training_improves_novel_views_and_writes_outputs(synth_dir, tmp_path):
     trainer = Trainer(scene, _cfg(150), run)
     result = trainer.train(progress=False)
     assert result["iterations"] == 150
-    model = load_scene_model(run)
+    model = SceneModel.load(run)
     after = evaluate_nvs(model, scene, scene.split("query"))
     assert after["mean_psnr"] > before + 5, (before, after["mean_psnr"])
     assert after["mean_psnr"] > 22
@@ -61,8 +61,6 @@ def test_training_improves_novel_views_and_writes_outputs(synth_dir, tmp_path):
 
 
 def load_like(trainer):
-    from gsffs.model.scene_file import SceneModel
-
     return SceneModel(trainer.model, trainer.filter_3d, {}, trainer.run_dir)
 
 

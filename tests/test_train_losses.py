@@ -1,4 +1,4 @@
-"""Photometric losses against direct computations."""
+"""Photometric and depth losses against direct computations."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from gsffs.train.losses import photometric_loss, psnr, ssim, ssim_map
+from gsffs.train.losses import depth_loss, photometric_loss, psnr, ssim, ssim_map
 
 
 def test_ssim_matches_direct_formula_at_an_interior_pixel():
@@ -61,3 +61,12 @@ def test_depth_to_normal_of_a_tilted_plane():
     depth = d / (rays @ n)  # z where the ray meets the plane (ray z = 1)
     normals = depth_to_normal(depth, fx, fy, cx, cy)
     assert torch.allclose(normals[5:-5, 5:-5], n.expand(20, 30, 3), atol=1e-6)
+
+
+def test_depth_loss_only_where_measured_and_opaque():
+    depth = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    target = torch.tensor([[1.5, float("nan")], [2.0, 0.0]])
+    alpha = torch.tensor([[0.9, 0.9], [0.9, 0.2]])
+    # Valid: (0, 0) (|1 - 1.5|) and (1, 0) (|3 - 2|); NaN and the transparent pixel are out.
+    assert torch.isclose(depth_loss(depth, target, alpha), torch.tensor(0.75))
+    assert depth_loss(depth, target, torch.zeros(2, 2)) is None

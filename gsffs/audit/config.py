@@ -1,4 +1,4 @@
-"""The privacy audit's configuration: one typed config, named profiles.
+"""The privacy audit's configuration: one typed config, its named profiles (``AUDIT_PROFILES``).
 
 ``default``: sized so that the four inverters (RGB, features, labels, 2D segmentation) train
 in about 25 minutes on the 2-core CPU for scenes at the CPU working resolution (measured:
@@ -11,8 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from gsffs.audit.inputs import INPUT_KINDS
-from gsffs.errors import InputError
+from gsffs.configs import Profiles
+
+# What the attack inverts: RGB renders (the reference), feature renders, label renders, and
+# the client's 2D segmentation (what a privacy-mode query sends).
+INPUT_KINDS = ("rgb", "features", "labels", "segmentation")
 
 
 @dataclass
@@ -21,7 +24,7 @@ class FamilyConfig:
     generated with several seeds (same layout, different textures), each trained with a plan
     of the demo; the inverters train on ``train_seeds`` and are scored on ``eval_seed``."""
 
-    plan: str = "quick"  # "tiny", "quick" (gsffs demo --quick) or "full" (gsffs demo)
+    plan: str = "quick"  # room size: "tiny", "quick" (gsffs demo --quick) or "full" (gsffs demo)
     train_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
     eval_seed: int = 0
 
@@ -49,24 +52,23 @@ class AuditConfig:
     family: FamilyConfig = field(default_factory=FamilyConfig)
 
 
-AUDIT_PROFILES = ("default", "tiny")
+AUDIT_PROFILES: Profiles[AuditConfig] = Profiles("privacy-audit profile")
+AUDIT_PROFILES.register("default", "four inverters in about 25 minutes on a 2-core CPU")(
+    AuditConfig
+)
 
 
-def audit_profile(name: str) -> AuditConfig:
-    """The named profile's config (see the module docstring)."""
-    if name == "default":
-        return AuditConfig()
-    if name == "tiny":
-        return AuditConfig(
-            profile="tiny",
-            inverter_width=8,
-            inverter_depth=2,
-            iterations=30,
-            batch_size=2,
-            crop_size=32,
-            log_interval=5,
-            max_views_per_scene=8,
-            num_examples=2,
-            family=FamilyConfig(plan="tiny", train_seeds=[1], eval_seed=0),
-        )
-    raise InputError(f"unknown privacy-audit profile {name!r}; choose one of {AUDIT_PROFILES}")
+@AUDIT_PROFILES.register("tiny", "a seconds-long smoke test (the test suite's)")
+def _tiny() -> AuditConfig:
+    return AuditConfig(
+        profile="tiny",
+        inverter_width=8,
+        inverter_depth=2,
+        iterations=30,
+        batch_size=2,
+        crop_size=32,
+        log_interval=5,
+        max_views_per_scene=8,
+        num_examples=2,
+        family=FamilyConfig(plan="tiny", train_seeds=[1], eval_seed=0),
+    )

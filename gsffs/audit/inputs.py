@@ -24,15 +24,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gsffs.audit.config import INPUT_KINDS
 from gsffs.data import Scene
 from gsffs.errors import InputError
-from gsffs.localize.private_scene import PrivateScene
 from gsffs.model.encoders import upsample_features
-from gsffs.model.scene_file import SceneModel
+from gsffs.model.scene_file import PrivateScene, SceneModel
 from gsffs.render import rasterize
 from gsffs.train.nvs import render_image
 
-INPUT_KINDS = ("rgb", "features", "labels", "segmentation")
 KIND_TITLES = {
     "rgb": "RGB render (full scene)",
     "features": "Feature render (full scene, GSFFs-PR Feature)",
@@ -78,35 +77,23 @@ def view_maps(
     n_threads: int | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Target image [3, H, W] and the requested maps [C, H, W] for view ``i`` of ``scene``."""
-    field_ = model.features
-    if field_ is None:
+    if model.features is None:
         raise InputError("this model has no feature field (train the joint phase)", model.path)
     image = torch.from_numpy(scene.load_image(i))
     size = tuple(image.shape[:2])
     cam = scene.cameras[i]
     w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
     stride = private.encoders.coarse_stride
-    levels = list(private.labels)
+    levels = private.levels
     out: dict[str, torch.Tensor] = {}
     if "rgb" in kinds:
         out["rgb"] = render_image(model, scene, i, n_threads).render.clamp(0, 1).permute(2, 0, 1)
     if "features" in kinds:
-        g = model.gaussians
+        splats = model.splats()
         per_level = []
-        for lv in field_.cfg.levels:
-            feats = field_.gaussian_features(lv, g.means, g.scales, g.unit_quats)
+        for lv in model.levels:
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
-            r = rasterize(
-                g.means,
-                g.unit_quats,
-                g.scales,
-                g.opacities,
-                feats,
-                w2c,
-                level_cam,
-                filter_3d=model.filter_3d,
-                n_threads=n_threads,
-            )
+            r = rasterize(*splats, model.level_channels(lv), w2c, level_cam, n_threads=n_threads)
             f = F.normalize(r.render, dim=-1).permute(2, 0, 1)
             if lv == "coarse":
                 f = upsample_features(f[None], stride, size)[0]

@@ -42,8 +42,7 @@ from gsffs.audit.storage import storage_audit
 from gsffs.configs import to_dict
 from gsffs.data import Scene, load_scene
 from gsffs.errors import InputError
-from gsffs.localize.private_scene import PrivateScene, export_private
-from gsffs.model.scene_file import SceneModel, load_scene_model, resolve_model_path
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private, resolve_model_path
 from gsffs.threads import set_threads
 from gsffs.train.losses import psnr, ssim
 
@@ -101,13 +100,12 @@ def load_audit_scene(run: str | Path, name: str, out: Path, progress: bool = Fal
     """Load a trained run with features, export its private scene into ``out/private`` and
     read it back from the file (what an attacker holds), with the storage audit."""
     model_file = resolve_model_path(run)
-    model = load_scene_model(model_file)
+    model = SceneModel.load(model_file)
     if model.features is None:
         raise InputError(
             "the privacy audit needs a run with features (gsffs train --stage all)", model_file
         )
-    downscale = float(model.meta.get("config", {}).get("image_downscale", 1.0))
-    scene = load_scene(_data_path(model, model_file), downscale=downscale)
+    scene = load_scene(_data_path(model, model_file), downscale=model.downscale)
     private_file = out / "private" / f"{name}.safetensors"
     if progress:
         print(f"[privacy-audit] {name}: exporting the private scene -> {private_file}")
@@ -416,7 +414,7 @@ def markdown_report(report: dict, out: Path) -> str:
     lines.append("")
     lines.append(
         "The check: only geometry, one integer label per Gaussian per level and the query-side "
-        "encoders (gsffs.localize.private_scene.allowed_tensor), encoder tensors matching the "
+        "encoders (gsffs.model.scene_file.allowed_private_tensor), encoder tensors matching the "
         "stored encoder config, per-Gaussian shapes and label ranges."
     )
     if problems:

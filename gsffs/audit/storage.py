@@ -1,6 +1,6 @@
 """Storage audit: what a private scene file holds, and what it costs beside the full scene.
 
-The check reuses the private scene's own rule (``gsffs.localize.private_scene.allowed_tensor``
+The check reuses the private scene's own rule (``gsffs.model.scene_file.allowed_private_tensor``
 with the levels its metadata names), then adds what that rule leaves open: the file's kind,
 encoder tensors that the stored encoder config does not define (an ``encoders.*`` name can
 hide anything), per-Gaussian shapes and label ranges.
@@ -14,8 +14,13 @@ import torch
 
 from gsffs.checkpoint import load_checkpoint
 from gsffs.errors import InputError
-from gsffs.localize.private_scene import GEOMETRY_KEYS, KIND, META_KEYS, allowed_tensor
 from gsffs.model.encoders import FeatureEncoders
+from gsffs.model.scene_file import (
+    GEOMETRY_KEYS,
+    PRIVATE_KIND,
+    PRIVATE_META_KEYS,
+    allowed_private_tensor,
+)
 
 
 def _nbytes(t: torch.Tensor) -> int:
@@ -32,9 +37,9 @@ def audit_private_file(path: str | Path) -> dict:
     path = Path(path)
     tensors, meta = load_checkpoint(path)
     problems: list[str] = []
-    if meta.get("kind") != KIND:
-        problems.append(f"kind is {meta.get('kind')!r}, not {KIND!r}")
-    extra_meta = sorted(set(meta) - set(META_KEYS))
+    if meta.get("kind") != PRIVATE_KIND:
+        problems.append(f"kind is {meta.get('kind')!r}, not {PRIVATE_KIND!r}")
+    extra_meta = sorted(set(meta) - set(PRIVATE_META_KEYS))
     if extra_meta:
         problems.append(f"metadata a private scene must not hold: {extra_meta}")
     levels = [str(lv) for lv in meta.get("levels", [])]
@@ -46,7 +51,7 @@ def audit_private_file(path: str | Path) -> dict:
             "dtype": str(t.dtype).replace("torch.", ""),
             "shape": list(t.shape),
             "bytes": _nbytes(t),
-            "allowed": allowed_tensor(k, levels),
+            "allowed": allowed_private_tensor(k, levels),
         }
         for k, t in sorted(tensors.items())
     ]
@@ -74,7 +79,7 @@ def audit_private_file(path: str | Path) -> dict:
         elif lab.numel() and (int(lab.min()) < 0 or int(lab.max()) >= k_classes):
             problems.append(f"labels.{lv} out of range [0, {k_classes})")
 
-    # An encoders.* name passes allowed_tensor; only the encoders' own state dict may use it.
+    # An encoders.* name passes allowed_private_tensor; only the encoders' state dict may use it.
     enc = {k[len("encoders.") :]: v for k, v in tensors.items() if k.startswith("encoders.")}
     try:
         FeatureEncoders.from_tensors(meta.get("encoders", {}), enc)

@@ -1,31 +1,50 @@
-"""Scene data layer: one Scene type, readers for COLMAP, NeRF, 7-Scenes and Cambridge."""
+"""Scene data layer: one Scene type, and the readers that make one, in one table.
+
+Adding a reader is one row of ``READERS``: its name (``--format``), how to recognise a folder
+(or file) of its layout, the function that reads it, and what it looks for (the error text of
+a failed auto-detection lists every row's). Auto-detection tries the rows in order.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from gsffs.data.cambridge import is_cambridge, read_cambridge
 from gsffs.data.colmap import find_model_dir, read_colmap
-from gsffs.data.nerf import read_nerf
+from gsffs.data.nerf import is_nerf, read_nerf
 from gsffs.data.scene import DepthSpec, Scene
 from gsffs.data.sevenscenes import is_sevenscenes, read_sevenscenes
 from gsffs.errors import InputError
 
-READERS: dict[str, Callable[..., Scene]] = {
-    "nerf": read_nerf,
-    "7scenes": read_sevenscenes,
-    "colmap": read_colmap,
-    "cambridge": read_cambridge,
-}
 
-# What auto-detection looks for, in order (the error message lists it).
-_LOOKED_FOR = [
-    "nerf: transforms.json (or transforms_train.json), or a *.json file given directly",
-    "7scenes: seq-XX/frame-XXXXXX.pose.txt",
-    "colmap: cameras.{txt,bin} + images.{txt,bin} in PATH, PATH/sparse/0 or PATH/sparse",
-    "cambridge: dataset_train.txt / dataset_test.txt",
-]
+@dataclass(frozen=True)
+class Reader:
+    name: str
+    detect: Callable[[Path], bool]
+    read: Callable[..., Scene]
+    looks_for: str
+
+
+READERS: tuple[Reader, ...] = (
+    Reader(
+        "nerf",
+        is_nerf,
+        read_nerf,
+        "transforms.json (or transforms_train.json), or a *.json file given directly",
+    ),
+    Reader("7scenes", is_sevenscenes, read_sevenscenes, "seq-XX/frame-XXXXXX.pose.txt"),
+    # before cambridge: the hloc distribution of Cambridge Landmarks is a COLMAP model
+    Reader(
+        "colmap",
+        lambda path: path.is_dir() and find_model_dir(path) is not None,
+        read_colmap,
+        "cameras.{txt,bin} + images.{txt,bin} in PATH, PATH/sparse/0 or PATH/sparse",
+    ),
+    Reader("cambridge", is_cambridge, read_cambridge, "dataset_train.txt / dataset_test.txt"),
+)
+FORMATS = tuple(r.name for r in READERS)
 
 
 def detect_format(path: str | Path) -> str:
@@ -33,18 +52,11 @@ def detect_format(path: str | Path) -> str:
     path = Path(path)
     if not path.exists():
         raise InputError("path not found", path)
-    if path.is_file():
-        if path.suffix == ".json":
-            return "nerf"
-    elif (path / "transforms.json").is_file() or (path / "transforms_train.json").is_file():
-        return "nerf"
-    elif is_sevenscenes(path):
-        return "7scenes"
-    elif find_model_dir(path) is not None:
-        return "colmap"
-    elif is_cambridge(path):
-        return "cambridge"
-    raise InputError("no known scene format here; looked for:\n  " + "\n  ".join(_LOOKED_FOR), path)
+    for reader in READERS:
+        if reader.detect(path):
+            return reader.name
+    looked_for = "\n  ".join(f"{r.name}: {r.looks_for}" for r in READERS)
+    raise InputError("no known scene format here; looked for:\n  " + looked_for, path)
 
 
 def load_scene(path: str | Path, format: str = "auto", **opts: object) -> Scene:  # noqa: A002
@@ -54,14 +66,24 @@ def load_scene(path: str | Path, format: str = "auto", **opts: object) -> Scene:
     colmap ``images``, ``mapping_list``, ``query_list``; 7scenes ``pgt``; cambridge ``focal``.
     """
     fmt = detect_format(path) if format == "auto" else format
-    if fmt not in READERS:
-        raise InputError(f"unknown format {fmt!r} (known: auto, {', '.join(READERS)})")
+    readers = {r.name: r.read for r in READERS}
+    if fmt not in readers:
+        raise InputError(f"unknown format {fmt!r} (known: auto, {', '.join(FORMATS)})")
     try:
-        return READERS[fmt](path, **opts)
+        return readers[fmt](path, **opts)
     except TypeError as e:
         if "unexpected keyword argument" in str(e):
             raise InputError(f"reader {fmt!r}: {e}") from None
         raise
 
 
-__all__ = ["READERS", "DepthSpec", "InputError", "Scene", "detect_format", "load_scene"]
+__all__ = [
+    "FORMATS",
+    "READERS",
+    "DepthSpec",
+    "InputError",
+    "Reader",
+    "Scene",
+    "detect_format",
+    "load_scene",
+]

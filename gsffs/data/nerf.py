@@ -34,6 +34,13 @@ _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".PNG")
 _DIST_KEYS = ("k1", "k2", "p1", "p2", "k3")
 
 
+def is_nerf(path: Path) -> bool:
+    """A transforms.json (or transforms_train.json) in the folder, or a .json file itself."""
+    if path.is_file():
+        return path.suffix == ".json"
+    return (path / "transforms.json").is_file() or (path / "transforms_train.json").is_file()
+
+
 def _load_json(path: Path) -> dict:
     try:
         data = json.loads(path.read_text())

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gsffs.atomic import write_text_atomic
+from gsffs.configs import Profiles
 from gsffs.geometry.conventions import invert_pose, w2c_opencv_to_c2w_opengl
 
 ROOM_MIN = np.array([-2.0, -2.5, 0.0])
@@ -35,6 +36,18 @@ class RoomConfig:
     query_every: int = 4
     fov_deg: float = 70.0
     seed: int = 0
+
+
+# The sizes the embedded runs use; each goes with the training profile "room-<size>"
+# (gsffs.train.config).
+ROOMS: Profiles[RoomConfig] = Profiles("room size")
+ROOMS.register("full", "160x120, 48 views (gsffs demo)")(RoomConfig)
+ROOMS.register("quick", "96x72, 32 views (gsffs demo --quick)")(
+    lambda: RoomConfig(width=96, height=72, n_views=32)
+)
+ROOMS.register("tiny", "48x36, 16 views (the test suite's audit)")(
+    lambda: RoomConfig(width=48, height=36, n_views=16)
+)
 
 
 # ---- procedural textures ----------------------------------------------------------------

@@ -318,7 +318,8 @@ def triangulate_scene(
     return SfmResult(x[keep], colors, stats, observations)
 
 
-def _cache_key(scene: Scene, ids: list[int], o: SfmOptions) -> str:
+def cache_key(scene: Scene, ids: list[int], o: SfmOptions) -> str:
+    """The name of the cached SfM points of these images and options (changes with either)."""
     h = hashlib.sha256()
     facts = {
         "version": _CACHE_VERSION,
@@ -345,7 +346,7 @@ def ensure_points(scene: Scene, cache_dir: str | Path, options: SfmOptions | Non
         return scene
     o = options or SfmOptions()
     ids = scene.split("mapping")
-    key = _cache_key(scene, ids, o)
+    key = cache_key(scene, ids, o)
     path = Path(cache_dir) / CACHE_NAME
     if path.is_file():
         try:

@@ -12,7 +12,15 @@ from gsffs.geometry.conventions import (
 )
 from gsffs.geometry.pose_error import rotation_error_deg, translation_error
 from gsffs.geometry.posefile import read_poses, write_poses
-from gsffs.geometry.se3 import apply_transform, invert_transform, make_transform, se3_exp, se3_log
+from gsffs.geometry.se3 import (
+    apply_transform,
+    invert_transform,
+    left_update,
+    make_transform,
+    orthonormalize,
+    se3_exp,
+    se3_log,
+)
 from gsffs.geometry.so3 import (
     check_rotation,
     matrix_to_quat,
@@ -31,9 +39,11 @@ __all__ = [
     "check_rotation",
     "invert_pose",
     "invert_transform",
+    "left_update",
     "make_transform",
     "matrix_to_quat",
     "matrix_to_quat_wxyz",
+    "orthonormalize",
     "quat_to_matrix",
     "quat_wxyz_to_matrix",
     "read_poses",

@@ -30,7 +30,7 @@ def skew(w: torch.Tensor) -> torch.Tensor:
     )
 
 
-def _rotation_coefficients(theta2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def rotation_coefficients(theta2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, stable at t = 0."""
     small = theta2 < _SMALL_ANGLE2
     safe2 = torch.where(small, torch.ones_like(theta2), theta2)
@@ -50,7 +50,7 @@ def _rotation_coefficients(theta2: torch.Tensor) -> tuple[torch.Tensor, torch.Te
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
     """Rodrigues: [..., 3] axis-angle -> [..., 3, 3] rotation matrix."""
     theta2 = (w * w).sum(-1)
-    a, b, _ = _rotation_coefficients(theta2)
+    a, b, _ = rotation_coefficients(theta2)
     k = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(k.shape)
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)

@@ -1,6 +1,6 @@
 """Refinement objectives: functions of a world-to-camera pose that render and compare.
 
-Each builder fixes what does not depend on the pose (the Gaussians, their channels, the
+Each builder fixes what does not depend on the pose (the splats, their channels, the
 query's maps) and returns ``objective(w2c) -> loss``. Pixels count where the render is
 opaque enough (alpha above ``min_alpha``) and, for the GoF mode, where the distortion is
 below ``max_distortion``; ``mask`` (True = use) removes sky / user-masked pixels.
@@ -12,7 +12,7 @@ import torch
 
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.localize.refine import Objective
-from gsffs.model.scene_file import SceneModel
+from gsffs.model.scene_file import Splats
 from gsffs.render import rasterize
 
 
@@ -24,34 +24,22 @@ def _valid(out, min_alpha: float, mask: torch.Tensor | None) -> torch.Tensor:
 
 
 def photometric_objective(
-    model: SceneModel,
+    splats: Splats,
+    colors: torch.Tensor,
     image: torch.Tensor,
     camera: PinholeCamera,
-    colors_from: torch.Tensor,
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
 ) -> Objective:
     """The "Vanilla-GS" baseline: mean squared RGB difference to the query image [H, W, 3].
 
-    Colours are evaluated once, from the SH seen at ``colors_from`` (the initial camera
-    center): the view dependence barely changes over a refinement.
+    ``colors`` [N, 3] are evaluated once by the caller, from the SH seen at the initial camera
+    center: the view dependence barely changes over a refinement.
     """
-    g = model.gaussians
-    with torch.no_grad():
-        means, quats, scales, opac = (
-            g.means.detach(),
-            g.unit_quats.detach(),
-            g.scales.detach(),
-            g.opacities.detach(),
-        )
-        colors = g.colors(colors_from).detach()
-    filt = None if model.filter_3d is None else model.filter_3d.detach()
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(
-            means, quats, scales, opac, colors, w2c, camera, filter_3d=filt, n_threads=n_threads
-        )
+        out = rasterize(*splats, colors, w2c, camera, n_threads=n_threads)
         valid = _valid(out, min_alpha, mask)
         if not valid.any():
             return out.render.sum() * float("nan")  # nothing rendered: report divergence
@@ -61,26 +49,24 @@ def photometric_objective(
 
 
 def feature_objective(
-    geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    splats: Splats,
     features: torch.Tensor,
     f2d: torch.Tensor,
     camera: PinholeCamera,
-    filter_3d: torch.Tensor | None = None,
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
 ) -> Objective:
     """GSFFs-PR Feature: mean over valid pixels of ||F2D - F3D(P)||^2.
 
-    ``geometry`` = (means, quats, scales, opacities); ``features`` [N, D] per Gaussian;
-    ``f2d`` [D, h, w] unit encoder features on the grid of ``camera`` (for the coarse level the
-    camera at the encoder's stride). Rendered features are L2-normalised per pixel, as in
-    training.
+    ``features`` [N, D] per Gaussian; ``f2d`` [D, h, w] unit encoder features on the grid of
+    ``camera`` (for the coarse level the camera at the encoder's stride). Rendered features are
+    L2-normalised per pixel, as in training.
     """
     target = f2d.permute(1, 2, 0).detach()
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(*geometry, features, w2c, camera, filter_3d=filter_3d, n_threads=n_threads)
+        out = rasterize(*splats, features, w2c, camera, n_threads=n_threads)
         valid = _valid(out, min_alpha, mask)
         if not valid.any():
             return out.render.sum() * float("nan")
@@ -91,7 +77,7 @@ def feature_objective(
 
 
 def label_objective(
-    geometry: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    splats: Splats,
     one_hot: torch.Tensor,
     labels2d: torch.Tensor,
     camera: PinholeCamera,
@@ -113,7 +99,7 @@ def label_objective(
     k = one_hot.shape[1]
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(*geometry, one_hot, w2c, camera, n_threads=n_threads)
+        out = rasterize(*splats, one_hot, w2c, camera, n_threads=n_threads)
         valid = _valid(out, min_alpha, mask)
         if not valid.any():
             return out.render.sum() * float("nan")

@@ -10,16 +10,15 @@ Modes (paper sec. 3.3 and 4; docs/method.md §1):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from gsffs.data import Scene
 from gsffs.errors import InputError
+from gsffs.geometry.conventions import camera_center
+from gsffs.localize.config import MODES, LocalizeConfig
 from gsffs.localize.objectives import feature_objective, label_objective, photometric_objective
-from gsffs.localize.private_scene import PrivateScene
 from gsffs.localize.refine import (
     OPTIMIZERS,
     Level,
@@ -29,43 +28,8 @@ from gsffs.localize.refine import (
     scene_bounds,
 )
 from gsffs.localize.retrieval import gem_pool, thumbnail_descriptor, top_k
-from gsffs.model.scene_file import SceneModel
+from gsffs.model.scene_file import PrivateScene, SceneModel, load_model
 from gsffs.threads import set_threads
-
-MODES = ("feature", "privacy", "photometric")
-
-
-@dataclass
-class LocalizeConfig:
-    """Refinement schedule (paper, appendix B.3: lr coarse/fine and steps per dataset)."""
-
-    coarse_steps: int = 75
-    fine_steps: int = 150
-    coarse_lr: float = 0.2
-    fine_lr: float = 0.1
-    photometric_steps: int = 150
-    photometric_lr: float = 0.2
-    min_alpha: float = 0.5
-    patience: int = 40
-    top_k: int = 1  # retrieved starts; the lowest final loss wins
-    optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
-    # Privacy: the rendered labels are mixed with the uniform distribution by this much before
-    # the CE (objectives.label_objective; 0 = the paper's plain CE). On fox, first 6 queries
-    # from retrieval, L-BFGS: median 0.79 % -> 0.45 % of the scene distance, 0.400 -> 0.168
-    # deg (benchmarks/results/refinement_privacy.md).
-    label_smoothing: float = 0.5
-    retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
-
-
-LOCALIZE_PROFILES = {
-    "7scenes": LocalizeConfig(),
-    "cambridge": LocalizeConfig(150, 300, 0.5, 0.2),
-    "indoor6": LocalizeConfig(150, 300, 0.3, 0.2),
-    # L-BFGS: 2.6x fewer renders than Adam for about the same errors on fox (see refine).
-    "cpu": LocalizeConfig(
-        20, 30, 1.0, 1.0, photometric_steps=40, photometric_lr=1.0, optimizer="lbfgs"
-    ),
-}
 
 
 class Localizer:
@@ -89,44 +53,24 @@ class Localizer:
                 "full model",
                 model.path,
             )
-        if isinstance(model, SceneModel) and mode == "feature" and model.features is None:
+        if mode == "feature" and model.features is None:
             raise InputError("this model has no feature field: train the joint phase", model.path)
         if isinstance(model, SceneModel) and mode == "privacy":
-            model = PrivateScene.from_model(model)
+            model = model.private()
         self.model, self.scene, self.mode, self.cfg = model, scene, mode, cfg
         self.n_threads = n_threads
         self.mapping = scene.split("mapping") or list(range(len(scene)))
         self.distance = scene.scale_facts()["median_camera_distance"]
         self.bounds = scene_bounds(scene.centers[self.mapping])
-        self.encoders = None
-        if isinstance(model, PrivateScene):
-            self.encoders = model.encoders
-        elif model.features is not None:
-            self.encoders = model.features.encoders
-        self._per_gaussian = self._precompute()
+        self.encoders = model.encoders
+        # What does not depend on the query: the splats and each level's channels (features
+        # in feature mode, one-hot labels in privacy mode; photometric colours depend on the
+        # start and are evaluated per query).
+        self.splats = model.splats()
+        self.channels = (
+            {} if mode == "photometric" else {lv: model.level_channels(lv) for lv in model.levels}
+        )
         self._db: np.ndarray | None = None
-
-    @torch.no_grad()
-    def _precompute(self) -> dict:
-        """What does not depend on the query: geometry, per-level features or one-hot labels."""
-        m = self.model
-        if isinstance(m, PrivateScene):
-            geo = (m.means, m.quats, m.scales, m.opacities)
-            return {
-                "geometry": geo,
-                "filter": None,
-                "labels": {lv: m.one_hot(lv) for lv in m.labels},
-            }
-        g = m.gaussians
-        geo = (g.means.detach(), g.unit_quats.detach(), g.scales.detach(), g.opacities.detach())
-        out = {"geometry": geo, "filter": m.filter_3d}
-        if self.mode == "feature":
-            f = m.features
-            out["features"] = {
-                lv: f.gaussian_features(lv, g.means, g.scales, g.unit_quats).detach()
-                for lv in f.cfg.levels
-            }
-        return out
 
     # ---- retrieval ------------------------------------------------------------------------
     def _descriptor(self, image: np.ndarray) -> np.ndarray:
@@ -150,39 +94,42 @@ class Localizer:
 
     # ---- refinement -----------------------------------------------------------------------
     def levels(self, i: int, image: np.ndarray, init_w2c: np.ndarray) -> list[Level]:
-        cfg, pre, cam = self.cfg, self._per_gaussian, self.scene.cameras[i]
+        cfg, cam = self.cfg, self.scene.cameras[i]
         img_t = torch.from_numpy(image)
         if self.mode == "photometric":
-            center = torch.as_tensor(-init_w2c[:3, :3].T @ init_w2c[:3, 3], dtype=torch.float32)
+            center = torch.as_tensor(camera_center(init_w2c), dtype=torch.float32)
             obj = photometric_objective(
-                self.model, img_t, cam, center, cfg.min_alpha, n_threads=self.n_threads
+                self.splats,
+                self.model.colors(center),
+                img_t,
+                cam,
+                cfg.min_alpha,
+                n_threads=self.n_threads,
             )
             return [Level("rgb", obj, cfg.photometric_steps, cfg.photometric_lr)]
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
         stride = self.encoders.coarse_stride
         steps = {"coarse": (cfg.coarse_steps, cfg.coarse_lr), "fine": (cfg.fine_steps, cfg.fine_lr)}
-        available = pre["features"] if self.mode == "feature" else pre["labels"]
         out = []
         for lv in ("coarse", "fine"):
-            if lv not in available:
+            if lv not in self.channels:
                 continue
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
             if self.mode == "feature":
                 obj = feature_objective(
-                    pre["geometry"],
-                    available[lv],
+                    self.splats,
+                    self.channels[lv],
                     enc[lv][0],
                     level_cam,
-                    pre["filter"],
                     cfg.min_alpha,
                     n_threads=self.n_threads,
                 )
             else:
                 labels2d = enc[f"{lv}_logits"][0].argmax(0)
                 obj = label_objective(
-                    pre["geometry"],
-                    available[lv],
+                    self.splats,
+                    self.channels[lv],
                     labels2d,
                     level_cam,
                     cfg.min_alpha,
@@ -248,17 +195,6 @@ def initial_poses(
     return starts
 
 
-def resolve_model(path: str | Path) -> SceneModel | PrivateScene:
-    """A run folder or scene file -> SceneModel; a private scene file -> PrivateScene."""
-    from gsffs.checkpoint import read_checkpoint_meta
-    from gsffs.model.scene_file import load_scene_model, resolve_model_path
-
-    file = resolve_model_path(path)
-    if read_checkpoint_meta(file).get("kind") == "gsffs.private_scene":
-        return PrivateScene.load(file)
-    return load_scene_model(file)
-
-
 # ---- many queries, optionally in worker processes -------------------------------------------
 
 _WORKER: dict = {}
@@ -278,7 +214,7 @@ def _worker_init(
 
     set_threads(threads)
     scene = load_scene(data, format=fmt, downscale=downscale)
-    _WORKER["localizer"] = Localizer(resolve_model(model_path), scene, mode, cfg, n_threads=threads)
+    _WORKER["localizer"] = Localizer(load_model(model_path), scene, mode, cfg, n_threads=threads)
 
 
 def _worker_run(i: int, starts: list[np.ndarray]) -> tuple[int, np.ndarray, dict]:

@@ -1,7 +1,10 @@
 """Pose refinement on SE(3) through the differentiable rasterizer (paper sec. 3.3 / 4).
 
 The pose is a world-to-camera T updated by left multiplication, T <- exp(xi) T with
-xi = (rho, theta) (docs/method.md §4, MonoGS / pixloc). Levels run in order (coarse, then fine),
+xi = (rho, theta) (docs/method.md §4, MonoGS / pixloc): ``geometry.se3.left_update``, the one
+update that the optimisers here and :class:`PoseParameter` (a pose as an ``nn.Module``, for
+hand-written optimisation loops) share. The objective is a callable of the pose: this module
+never calls the renderer itself. Levels run in order (coarse, then fine),
 each with its own objective, step count and learning rate. Two optimisers: Adam as in the
 paper (xi folded into T and reset to zero after every step), and L-BFGS with a line search
 (xi relative to the level's start), the cpu profile's choice: it needs ~2.6x fewer renders.
@@ -28,9 +31,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import nn
 
 from gsffs.geometry.conventions import camera_center
-from gsffs.geometry.se3 import se3_exp
+from gsffs.geometry.se3 import left_update, orthonormalize
 
 STEP_UNIT = 0.01
 OPTIMIZERS = ("adam", "lbfgs")
@@ -54,6 +58,34 @@ class RefineResult:
     initial_loss: float
     final_loss: float
     levels: list[dict] = field(default_factory=list)  # per level: steps, ms_per_step, losses
+
+
+class PoseParameter(nn.Module):
+    """A world-to-camera pose refined by a twist: ``matrix()`` = exp(xi) @ base.
+
+    ``translation_scale`` multiplies rho (e.g. the scene depth), so that one learning rate
+    fits rotation and translation (docs/method.md §3). After each optimiser step call
+    ``commit()``: it folds xi into ``base`` and zeros xi (MonoGS / pixloc convention), so xi
+    always stays small.
+    """
+
+    def __init__(self, viewmat: torch.Tensor, translation_scale: float = 1.0):
+        super().__init__()
+        self.register_buffer("base", viewmat.detach().clone())
+        self.xi = nn.Parameter(torch.zeros(6, dtype=viewmat.dtype, device=viewmat.device))
+        self.translation_scale = float(translation_scale)
+
+    def matrix(self) -> torch.Tensor:
+        """Current pose exp(xi) @ base (differentiable in xi)."""
+        return left_update(self.xi, self.base, self.translation_scale)
+
+    forward = matrix
+
+    @torch.no_grad()
+    def commit(self) -> None:
+        """base <- exp(xi) @ base, xi <- 0; re-orthonormalise the rotation against drift."""
+        self.base.copy_(orthonormalize(self.matrix()))
+        self.xi.zero_()
 
 
 class _Stop(Exception):
@@ -100,7 +132,7 @@ def _run_adam(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None:
     param = torch.zeros(6, requires_grad=True)
     opt = torch.optim.Adam([param], lr=track.level.lr)
     for _ in range(track.level.steps):
-        pose = se3_exp(param * scale) @ base
+        pose = left_update(param, base, scale)
         if track.outside(pose):
             raise _Stop(LEFT_BOUNDS)
         loss = track.evaluate(pose)
@@ -108,7 +140,7 @@ def _run_adam(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None:
         loss.backward()
         opt.step()
         with torch.no_grad():
-            base = _orthonormalise(se3_exp(param * scale) @ base)
+            base = orthonormalize(left_update(param, base, scale))
             param.zero_()
 
 
@@ -147,7 +179,7 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
     def closure() -> torch.Tensor:
         nonlocal outside
         opt.zero_grad(set_to_none=True)
-        pose = se3_exp(param * scale) @ base
+        pose = left_update(param, base, scale)
         if track.outside(pose):
             outside += 1
             if outside >= MAX_OUTSIDE_TRIALS:
@@ -204,7 +236,7 @@ def refine_pose(
         if math.isnan(initial_loss):
             initial_loss = track.first_loss
         if track.best_pose is not None:
-            best_pose = _orthonormalise(track.best_pose)
+            best_pose = orthonormalize(track.best_pose)
         records.append(
             {
                 "level": level.name,
@@ -219,13 +251,6 @@ def refine_pose(
         base = best_pose.clone()
     final = records[-1]["best_loss"] if records else math.nan
     return RefineResult(best_pose.double().numpy(), status, initial_loss, final, records)
-
-
-def _orthonormalise(pose: torch.Tensor) -> torch.Tensor:
-    u, _, vh = torch.linalg.svd(pose[:3, :3])
-    out = pose.clone()
-    out[:3, :3] = u @ vh
-    return out
 
 
 def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:

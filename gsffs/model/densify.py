@@ -7,11 +7,15 @@ whose threshold is the quantile that selects the same fraction as the plain crit
 
 The model's parameters are replaced by new tensors; the Adam moments of surviving Gaussians
 are carried over and new Gaussians start with zero moments, as in the reference code.
+
+``DensifyStrategy`` runs these on the 3DGS schedule and owns the gradient statistics, in the
+shape of gsplat's ``DefaultStrategy``: the training loop calls ``step_post_backward`` once per
+step and does what the returned ``DensifyStep`` asks of it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -193,3 +197,111 @@ def reset_opacity(
             for key in ("exp_avg", "exp_avg_sq"):
                 if key in state:
                     state[key].zero_()
+
+
+STATS_NAMES = ("grad_sum", "abs_grad_sum", "count", "max_radius")
+
+
+@dataclass
+class DensifyStep:
+    """What one strategy step did, and what the training loop must do about it."""
+
+    counts: dict[str, int] | None = None  # densify_and_prune's counts, if it ran this step
+    # The means before densification: Gaussians were added and removed, so whatever is kept
+    # per Gaussian outside the model (prototype labels) must be carried over from these.
+    old_means: torch.Tensor | None = None
+    refresh_filter: bool = False  # recompute the 3D filter (the means changed or moved)
+    opacity_reset: bool = False
+
+    @property
+    def densified(self) -> bool:
+        return self.counts is not None
+
+
+@dataclass
+class DensifyStrategy:
+    """Adaptive density control on the 3DGS / GoF schedule (iterations are absolute).
+
+    Between ``densify_from`` and ``densify_until`` it accumulates gradient statistics every
+    step and densifies and prunes every ``densify_interval`` iterations
+    (``densify_interval_late`` from ``densify_late_from``); it resets opacities every
+    ``opacity_reset_interval`` iterations. Densification updates the optimiser's state itself
+    (``densify_and_prune``); the caller carries its own per-Gaussian data over and recomputes
+    the 3D filter when the returned ``DensifyStep`` says so.
+    """
+
+    cfg: DensifyConfig
+    extent: float  # the scene extent the scale thresholds are fractions of
+    # The schedule: no defaults here, the training config (GeometryConfig) holds them.
+    densify_from: int
+    densify_until: int
+    densify_interval: int
+    densify_interval_late: int
+    densify_late_from: int
+    opacity_reset_interval: int
+    # GoF keeps the 3D filter current after densification ends, every this many iterations.
+    filter_interval: int = 100
+    generator: torch.Generator | None = None  # draws the centers of split Gaussians
+    stats: DensifyStats = field(default_factory=lambda: DensifyStats(0))
+
+    def initialize_state(self, n: int) -> None:
+        """Fresh statistics for ``n`` Gaussians."""
+        self.stats = DensifyStats(n)
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """The statistics as checkpoint entries ``densify.<name>``."""
+        return {f"densify.{name}": getattr(self.stats, name).contiguous() for name in STATS_NAMES}
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        """Restore what ``state_tensors`` saved."""
+        self.stats = DensifyStats(len(tensors["densify.count"]))
+        for name in STATS_NAMES:
+            setattr(self.stats, name, tensors[f"densify.{name}"].clone())
+
+    def interval(self, iteration: int) -> int:
+        """The densification interval in force at ``iteration``."""
+        if iteration < self.densify_late_from:
+            return self.densify_interval
+        return self.densify_interval_late
+
+    def step_post_backward(
+        self,
+        model: GaussianModel,
+        optimizer: torch.optim.Optimizer | None,
+        step: int,
+        render,
+    ) -> DensifyStep:
+        """After the backward and optimiser step of iteration ``step``: add its view-space
+        gradients (from ``render``, the RenderOutput the loss was computed on) to the
+        statistics, then densify / prune / reset opacities if iteration ``step + 1`` is due."""
+        if step < self.densify_until:
+            with torch.no_grad():
+                grad = render.means2d_grad()
+                if grad is not None:
+                    self.stats.update(grad, render.radii, render.width, render.height)
+        it1 = step + 1
+        out = DensifyStep()
+        if self.densify_from <= it1 < self.densify_until and it1 % self.interval(it1) == 0:
+            out.old_means = model.means.detach().clone()
+            # Right after an opacity reset every opacity is low: give them one interval to
+            # recover before pruning by opacity (3DGS's 100 iterations at the paper's scale).
+            reset_every = self.opacity_reset_interval
+            last_reset = (it1 - 1) // reset_every * reset_every
+            recovered = last_reset == 0 or it1 - last_reset > self.interval(it1)
+            out.counts = densify_and_prune(
+                model,
+                optimizer,
+                self.stats,
+                self.cfg,
+                self.extent,
+                prune_large=it1 > reset_every,  # oversized: only after the first reset
+                generator=self.generator,
+                prune_transparent=recovered,
+            )
+            out.refresh_filter = True
+        elif it1 % self.filter_interval == 0 and it1 >= self.densify_until:
+            out.refresh_filter = True
+        if it1 < self.densify_until and it1 % self.opacity_reset_interval == 0:
+            reset_opacity(model, optimizer, self.cfg.opacity_reset_value)
+            out.opacity_reset = True
+        return out

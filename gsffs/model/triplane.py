@@ -14,7 +14,7 @@ sum 1, and sum the three per-plane features (appendix A.3 says summed; section 3
 averaged: that is the same up to a factor 3, which the learned planes absorb).
 
 Backends: ``"numba"`` (CPU; default there) runs the lookups in the kernels of
-``_triplane_kernels`` through :class:`TriplaneSample` (race-free, no atomics; ~10-30x faster
+``triplane_kernels`` through :class:`TriplaneSample` (race-free, no atomics; ~10-30x faster
 than grid_sample on CPU, whose backward scatters with atomics); ``"torch"`` is the
 ``F.grid_sample`` reference (default on CUDA). Both compute the same function; the sample
 positions and kernel weights are built by the same torch code, so gradients reach means,
@@ -36,7 +36,7 @@ from torch.autograd.function import once_differentiable
 
 from gsffs.errors import InputError
 from gsffs.geometry.so3 import quat_to_matrix
-from gsffs.model import _triplane_kernels as _k
+from gsffs.model import triplane_kernels as kernels
 
 # (axis for the plane's column coordinate, axis for its row coordinate) per plane.
 PLANE_AXES: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))
@@ -204,10 +204,10 @@ class TriplaneSample(torch.autograd.Function):
         w = weights.detach().contiguous().numpy()
         res = planes.shape[1]
         pl, u = planes_c.numpy(), uv_c.numpy()
-        orders, edges = _k.plane_orders(u, MORTON_BITS, res, int(n_bands))
-        consts = _k.make_consts(pl.dtype, res)
+        orders, edges = kernels.plane_orders(u, MORTON_BITS, res, int(n_bands))
+        consts = kernels.make_consts(pl.dtype, res)
         out = np.empty((uv.shape[0], planes.shape[3]), dtype=pl.dtype)
-        _k.sample_forward(pl, u, w, orders, consts, out)
+        kernels.sample_forward(pl, u, w, orders, consts, out)
         ctx.save_for_backward(planes_c, uv_c, weights)
         ctx.kernel_state = (orders, edges, consts)
         return torch.from_numpy(out)
@@ -223,10 +223,10 @@ class TriplaneSample(torch.autograd.Function):
         grad_planes = grad_uv = None
         if ctx.needs_input_grad[0]:
             grad_planes = torch.empty(planes.shape, dtype=planes.dtype)
-            _k.sample_backward_planes(u, w, orders, consts, go, edges, grad_planes.numpy())
+            kernels.sample_backward_planes(u, w, orders, consts, go, edges, grad_planes.numpy())
         if ctx.needs_input_grad[1]:
             grad_uv = torch.empty(uv.shape, dtype=uv.dtype)
-            _k.sample_backward_uv(planes.numpy(), u, w, orders, consts, go, grad_uv.numpy())
+            kernels.sample_backward_uv(planes.numpy(), u, w, orders, consts, go, grad_uv.numpy())
         return grad_planes, grad_uv, None, None
 
 
@@ -237,7 +237,7 @@ class _TotalVariation(torch.autograd.Function):
     def forward(ctx, planes):  # noqa: D102
         pc = planes.detach().contiguous()
         _, n_r, n_c, n_d = pc.shape
-        rows, cols = _k.tv_forward(pc.numpy())
+        rows, cols = kernels.tv_forward(pc.numpy())
         n_rows, n_cols = 3 * max(n_r - 1, 0) * n_c * n_d, 3 * n_r * max(n_c - 1, 0) * n_d
         ctx.save_for_backward(pc)
         ctx.counts = (n_rows, n_cols)
@@ -251,7 +251,7 @@ class _TotalVariation(torch.autograd.Function):
         g = float(grad)
         scales = np.array([0.5 * g / n_rows, 0.5 * g / n_cols, 0.0], dtype=pc.numpy().dtype)
         out = torch.empty_like(pc)
-        _k.tv_backward(pc.numpy(), scales, out.numpy())
+        kernels.tv_backward(pc.numpy(), scales, out.numpy())
         return out
 
 

@@ -1,4 +1,6 @@
-"""Tile binning: which 16x16 tiles each projected Gaussian touches, sorted by (tile, depth).
+"""Tile binning: which square tiles each projected Gaussian touches, sorted by (tile, depth).
+
+The result is one :class:`TileBins`, the tile lists every rasterize-to-pixels stage reads.
 
 A Gaussian covers the tiles of its 3-sigma square box (center +- radius), as gsplat's
 ``isect_tiles``: tiles [floor((m - r) / T), ceil((m + r) / T)) in x and y, clamped to the
@@ -9,9 +11,40 @@ argsort of the depths): numpy's lexsort on (tile, depth) cost as much as the for
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 import torch
+
+
+class TileBins(NamedTuple):
+    """Each tile's Gaussians, front to back: tile t (row-major, t = ty * tiles_x + tx, tiles of
+    ``tile_size`` pixels over a ``width`` x ``height`` image) lists
+    ``flatten_ids[tile_offsets[t]:tile_offsets[t + 1]]``."""
+
+    tile_offsets: torch.Tensor  # [n_tiles + 1] int64 (int32 accepted)
+    flatten_ids: torch.Tensor  # [M] int32 Gaussian ids (int64 accepted)
+    width: int
+    height: int
+    tile_size: int
+
+    @property
+    def tiles_x(self) -> int:
+        return (self.width + self.tile_size - 1) // self.tile_size
+
+    @property
+    def tiles_y(self) -> int:
+        return (self.height + self.tile_size - 1) // self.tile_size
+
+    @property
+    def n_tiles(self) -> int:
+        return self.tiles_x * self.tiles_y
+
+    @property
+    def n_intersections(self) -> int:
+        """(tile, Gaussian) entries M."""
+        return int(self.flatten_ids.numel())
 
 
 @numba.njit(cache=True, nogil=True)
@@ -70,22 +103,24 @@ def bin_gaussians(
     width: int,
     height: int,
     tile_size: int = 16,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> TileBins:
     """Sort the (tile, Gaussian) intersections by tile, then depth (front to back).
 
-    Gaussians with radius 0 are skipped. Returns ``tile_offsets`` [n_tiles + 1] int64 and
-    ``flatten_ids`` [M] int32 (CPU tensors), the layout ``rasterize_to_pixels`` reads.
-    Depth ties keep index order, so the result is deterministic.
+    Gaussians with radius 0 are skipped. Returns :class:`TileBins` with ``tile_offsets``
+    [n_tiles + 1] int64 and ``flatten_ids`` [M] int32 (CPU tensors). Depth ties keep index
+    order, so the result is deterministic.
     """
     tiles_x, tiles_y = tile_grid(width, height, tile_size)
     n_tiles = tiles_x * tiles_y
     radii_np = radii.detach().cpu().numpy()
     vis = np.flatnonzero(radii_np > 0)
     if vis.size == 0:
-        return torch.zeros(n_tiles + 1, dtype=torch.int64), torch.zeros(0, dtype=torch.int32)
+        empty = torch.zeros(n_tiles + 1, dtype=torch.int64), torch.zeros(0, dtype=torch.int32)
+        return TileBins(*empty, int(width), int(height), int(tile_size))
     depth_np = depths.detach().cpu().numpy()
     order = vis[np.argsort(depth_np[vis], kind="stable")].astype(np.int64)
     means_np = np.ascontiguousarray(means2d.detach().cpu().numpy())
     rect = _tile_rects(means_np, radii_np, order, tile_size, tiles_x, tiles_y)
     offsets, flat = _counting_sort(order, rect, tiles_x, n_tiles)
-    return torch.from_numpy(offsets), torch.from_numpy(flat)
+    offsets_t, flat_t = torch.from_numpy(offsets), torch.from_numpy(flat)
+    return TileBins(offsets_t, flat_t, int(width), int(height), int(tile_size))

@@ -21,10 +21,12 @@ from collections.abc import Sequence
 
 import torch
 
+from gsffs.render.output import RenderOutput
 from gsffs.render.projection import apply_3d_filter
 
 
-def _import_gsplat():
+def import_gsplat():
+    """The gsplat module, or an ImportError that says how to install it."""
     try:
         import gsplat
     except ImportError as exc:
@@ -48,14 +50,12 @@ def rasterize_gsplat(
     far: float = 1e10,
     filter_3d: torch.Tensor | None = None,
     antialiased: bool = False,
-):
+) -> RenderOutput:
     """Render with gsplat on CUDA; returns a ``RenderOutput``. Inputs as validated by
     ``gsffs.render.rasterize`` (call that, with backend="gsplat" or "auto")."""
-    from gsffs.render.rasterize import RenderOutput
-
     if not means.is_cuda:
         raise ValueError(f"backend='gsplat' needs CUDA tensors, got device {means.device}")
-    gsplat = _import_gsplat()
+    gsplat = import_gsplat()
     fx, fy, cx, cy, width, height = intrinsics
     if filter_3d is not None:
         scales, opacities = apply_3d_filter(scales, opacities, filter_3d)

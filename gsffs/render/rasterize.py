@@ -3,68 +3,44 @@
 Pipeline (docs/method.md §5, as gsplat): projection in plain torch (autograd carries gradients
 to the Gaussians and to the pose), tile binning, then rasterize-to-pixels by a backend:
 
-* ``"numba"``: the CPU kernels (``gsffs.render.rasterize_pixels``), the CPU default;
-* ``"reference"``: the pure-torch reference (slow, obviously right; for tests);
+* ``"numba"``: the CPU kernels (host glue ``gsffs.render.ewa`` / ``gsffs.render.gof``), the
+  CPU default;
+* ``"reference"``: the pure-torch references (``gsffs.render.reference``; slow, obviously
+  right; for tests);
 * ``"gsplat"``: ``gsplat.rasterization`` on CUDA (``gsffs.render.gsplat_backend``);
 * ``"auto"``: gsplat for CUDA tensors, numba otherwise.
 
-Expected depth is blended in the same pass as one extra channel (camera z).
+``mode`` picks the pixel stage: "ewa" (3DGS splatting of the projected 2D Gaussian) or
+"gof" (GoF's ray-Gaussian evaluation). Expected depth is blended in the same pass as one
+extra channel (camera z).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch import nn
 
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
-from gsffs.geometry.se3 import se3_exp
-from gsffs.render.binning import bin_gaussians
-from gsffs.render.gof import GOF_NEAR, gof_ray_params, rasterize_gof, rasterize_gof_reference
+from gsffs.render.binning import TileBins, bin_gaussians
+from gsffs.render.ewa import rasterize_to_pixels
+from gsffs.render.gof import gof_ray_params, rasterize_gof
+from gsffs.render.gsplat_backend import rasterize_gsplat
+from gsffs.render.output import RenderOutput
 from gsffs.render.projection import apply_3d_filter, project_gaussians
-from gsffs.render.rasterize_pixels import rasterize_to_pixels
-from gsffs.render.reference import rasterize_to_pixels_reference
+from gsffs.render.reference import (
+    GOF_NEAR,
+    rasterize_gof_reference,
+    rasterize_to_pixels_reference,
+)
 
 BACKENDS = ("auto", "numba", "reference", "gsplat")
 # CPU tiles of 8x8 pixels: the kernels evaluate every pixel of a tile for each of its
-# Gaussians, and at CPU working resolutions most Gaussians cover a few pixels. Measured on the
-# fox model (70k Gaussians, 135x240, one thread): fwd+bwd 401 -> 319 ms (EWA) and 686 -> 473
-# ms (GoF) against 16x16 tiles; localization kernels -30%. (gsplat keeps its own 16.)
+# Gaussians, and at CPU working resolutions most Gaussians cover a few pixels (timings at this
+# default: benchmarks/results/render.md). gsplat keeps its own 16.
 TILE_SIZE = 8
-
-
-@dataclass
-class RenderOutput:
-    """What ``rasterize`` returns. Per-pixel maps are [H, W(, C)]; per-Gaussian ones [N]."""
-
-    render: torch.Tensor  # [H, W, C] blended channels (+ background)
-    alpha: torch.Tensor  # [H, W] accumulated opacity, 1 - final transmittance
-    depth: torch.Tensor  # [H, W] expected depth sum(w z) / alpha; 0 where alpha == 0
-    median_depth: torch.Tensor | None  # [H, W] z of the median contributor; None for gsplat
-    means2d: torch.Tensor  # [N, 2] projected centers; .grad = view-space gradient
-    radii: torch.Tensor  # [N] int32 3-sigma radius in pixels, 0 = culled
-    visible: torch.Tensor  # [N] bool, radii > 0
-    depths: torch.Tensor  # [N] camera-frame z
-    conics: torch.Tensor  # [N, 3] inverse 2D covariance
-    opacities: torch.Tensor  # [N] effective opacity (after 3D filter / antialiasing)
-    median_ids: torch.Tensor | None  # [H, W] int64 median contributor, -1 where none
-    n_pairs: int | None  # (pixel, Gaussian) pairs the forward kernel evaluated
-    n_intersections: int  # (tile, Gaussian) entries after binning
-    width: int
-    height: int
-    backend: str  # the backend that ran
-    extras: dict = field(default_factory=dict)  # backend-specific (gsplat's meta)
-
-    def means2d_grad(self) -> torch.Tensor | None:
-        """dL/d means2d after backward (the densification statistic), whatever the backend."""
-        if "means2d_batched" in self.extras:  # gsplat: [1, N, 2], the tensor its graph used
-            grad = self.extras["means2d_batched"].grad
-            return None if grad is None else grad[0]
-        return self.means2d.grad
 
 
 def _intrinsics(
@@ -179,43 +155,20 @@ def _pixels(
     conics: torch.Tensor,
     opacities: torch.Tensor,
     colors: torch.Tensor,
-    tile_offsets: torch.Tensor,
-    flatten_ids: torch.Tensor,
-    width: int,
-    height: int,
+    bins: TileBins,
     background: torch.Tensor | None,
     n_threads: int | None,
-    tile_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int | None]:
-    """The single switch between rasterize-to-pixels stages -> (render, alpha, median, pairs)."""
+    """The single switch between EWA rasterize-to-pixels stages -> (render, alpha, median,
+    pairs)."""
     if backend == "numba":
         stats: dict = {}
         render, alpha, median_ids = rasterize_to_pixels(
-            means2d,
-            conics,
-            opacities,
-            colors,
-            tile_offsets,
-            flatten_ids,
-            width,
-            height,
-            tile_size,
-            background,
-            n_threads=n_threads,
-            stats=stats,
+            means2d, conics, opacities, colors, bins, background, n_threads=n_threads, stats=stats
         )
         return render, alpha, median_ids, int(stats["pairs"])
     render, alpha, median_ids = rasterize_to_pixels_reference(
-        means2d,
-        conics,
-        opacities,
-        colors,
-        tile_offsets,
-        flatten_ids,
-        width,
-        height,
-        tile_size,
-        background,
+        means2d, conics, opacities, colors, bins, background
     )
     return render, alpha, median_ids, None
 
@@ -271,8 +224,6 @@ def rasterize(
     if backend == "gsplat" and mode == "gof":
         raise InputError("mode 'gof' has no gsplat kernel; use backend='numba' or 'reference'")
     if backend == "gsplat":
-        from gsffs.render.gsplat_backend import rasterize_gsplat
-
         return rasterize_gsplat(
             means,
             quats,
@@ -326,9 +277,7 @@ def rasterize(
     )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()  # densification reads the view-space gradient
-    tile_offsets, flatten_ids = bin_gaussians(
-        proj.means2d, proj.radii, proj.depths, width, height, tile_size
-    )
+    bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
     n_ch = channels.shape[1]
     # Camera z as one extra channel gives the expected depth in the same pass.
     colors = torch.cat([channels, proj.depths[:, None]], 1)
@@ -336,7 +285,7 @@ def rasterize(
     if background is not None:
         bg = torch.cat([background, background.new_zeros(1)])
 
-    if flatten_ids.numel() == 0:
+    if bins.n_intersections == 0:
         # Nothing on screen: the background, alpha 0. The zero term keeps the graph connected,
         # so that loss.backward() works (and gives zero gradients) as for any other view.
         zero = 0.0 * (proj.means2d.sum() + proj.opacities.sum() + colors.sum())
@@ -353,17 +302,13 @@ def rasterize(
             proj.conics,
             proj.opacities,
             colors,
-            tile_offsets,
-            flatten_ids,
-            width,
-            height,
+            bins,
             bg,
             n_threads,
-            tile_size,
         )
     has = alpha > 0
     depth = torch.where(has, render[..., n_ch] / torch.where(has, alpha, 1.0), 0.0)
-    if flatten_ids.numel() == 0:
+    if bins.n_intersections == 0:
         median_depth = depth.new_zeros(height, width)
     else:
         found = median_ids >= 0
@@ -381,7 +326,7 @@ def rasterize(
         opacities=proj.opacities,
         median_ids=median_ids,
         n_pairs=n_pairs,
-        n_intersections=int(flatten_ids.numel()),
+        n_intersections=bins.n_intersections,
         width=width,
         height=height,
         backend=backend,
@@ -413,9 +358,7 @@ def _rasterize_gof(
     )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
-    tile_offsets, flatten_ids = bin_gaussians(
-        proj.means2d, proj.radii, proj.depths, width, height, tile_size
-    )
+    bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
     params = gof_ray_params(means, quats, scales, viewmat)
     # Columns 15-16 hold the center's ray (mu_x / mu_z, mu_y / mu_z): take them from the 2D
     # means, the same function of the Gaussian, so that means2d.grad is the view-space
@@ -424,8 +367,8 @@ def _rasterize_gof(
     c = params.new_tensor([cx, cy])
     params = torch.cat([params[:, :15], (proj.means2d - c) / f, params[:, 17:]], 1)
     stats: dict = {}
-    args = (params, opacities, channels, tile_offsets, flatten_ids, width, height, fx, fy, cx, cy)
-    kwargs = dict(tile_size=tile_size, background=background, near=near, far=far)
+    args = (params, opacities, channels, bins, fx, fy, cx, cy)
+    kwargs = dict(background=background, near=near, far=far)
     if backend == "reference":
         maps = rasterize_gof_reference(*args, **kwargs)
     else:
@@ -443,67 +386,9 @@ def _rasterize_gof(
         opacities=opacities,
         median_ids=maps.median_ids,
         n_pairs=stats.get("pairs"),
-        n_intersections=int(flatten_ids.numel()),
+        n_intersections=bins.n_intersections,
         width=width,
         height=height,
         backend=backend,
         extras={"normals": maps.normal, "distortion": maps.distortion},
     )
-
-
-def twist_to_matrix(xi: torch.Tensor, translation_scale: float = 1.0) -> torch.Tensor:
-    """exp of the twist (translation_scale * rho, theta) -> [4, 4]."""
-    scale = xi.new_tensor([translation_scale] * 3 + [1.0] * 3)
-    return se3_exp(xi * scale)
-
-
-def render_at_twist(
-    xi: torch.Tensor,
-    viewmat: torch.Tensor,
-    means: torch.Tensor,
-    quats: torch.Tensor,
-    scales: torch.Tensor,
-    opacities: torch.Tensor,
-    channels: torch.Tensor,
-    camera: PinholeCamera | Sequence[float],
-    translation_scale: float = 1.0,
-    **kwargs,
-) -> RenderOutput:
-    """Render at exp(xi) @ viewmat (left update on world-to-camera, xi = (rho, theta)).
-
-    ``translation_scale`` multiplies rho (e.g. the scene depth), so that one learning rate fits
-    rotation and translation (docs/method.md §3). ``kwargs`` go to ``rasterize``.
-    """
-    if not isinstance(xi, torch.Tensor) or xi.shape != (6,):
-        raise InputError(f"xi: expected a [6] tensor (rho, theta), got {getattr(xi, 'shape', xi)}")
-    pose = twist_to_matrix(xi, translation_scale) @ viewmat
-    return rasterize(means, quats, scales, opacities, channels, pose, camera, **kwargs)
-
-
-class PoseParameter(nn.Module):
-    """A world-to-camera pose refined by a twist: ``matrix()`` = exp(xi) @ base.
-
-    After each optimiser step call ``commit()``: it folds xi into ``base`` and zeros xi
-    (MonoGS / pixloc convention), so xi always stays small.
-    """
-
-    def __init__(self, viewmat: torch.Tensor, translation_scale: float = 1.0):
-        super().__init__()
-        self.register_buffer("base", viewmat.detach().clone())
-        self.xi = nn.Parameter(torch.zeros(6, dtype=viewmat.dtype, device=viewmat.device))
-        self.translation_scale = float(translation_scale)
-
-    def matrix(self) -> torch.Tensor:
-        """Current pose exp(xi) @ base (differentiable in xi)."""
-        return twist_to_matrix(self.xi, self.translation_scale) @ self.base
-
-    forward = matrix
-
-    @torch.no_grad()
-    def commit(self) -> None:
-        """base <- exp(xi) @ base, xi <- 0; re-orthonormalise the rotation against drift."""
-        pose = self.matrix()
-        u, _, vh = torch.linalg.svd(pose[:3, :3])
-        pose[:3, :3] = u @ vh
-        self.base.copy_(pose)
-        self.xi.zero_()

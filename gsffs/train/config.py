@@ -1,13 +1,15 @@
-"""Training configuration: one typed config, two named profiles.
+"""Training configuration: one typed config, its named profiles (``TRAIN_PROFILES``).
 
 ``paper``: the paper's numbers (docs/method.md §2): 50k iterations, photometric only until 15k,
 densification until 15k (every 600 until 7.5k, 400 after), images downscaled x4 until 7.5k,
 GoF regularisers from 15k to the end; learning rates as GoF.
 ``cpu``: the geometry schedule in proportion (one fifth), sized so that fox's geometry phase
 at 1/8 resolution trains in under 20 minutes on a 2-core CPU, and a shorter joint phase with
-smaller triplanes so that it fits 40 minutes (see ``profile``).
+smaller triplanes so that it fits 40 minutes (docs/method.md §6).
+``room-full``, ``room-quick``, ``room-tiny``: the generated room of ``gsffs demo`` (and of the
+privacy audit's scene family) at three sizes.
 
-Iteration counts are absolute; ``profile(name)`` builds them from one scale factor so the
+Iteration counts are absolute; ``scaled_profile`` builds them from one scale factor so the
 proportions stay the paper's.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from gsffs.configs import Profiles, apply_overrides
 from gsffs.model.densify import DensifyConfig
 from gsffs.model.feature_field import FeatureConfig
 
@@ -94,9 +97,6 @@ def _scaled(cfg: TrainConfig, factor: float) -> TrainConfig:
     return cfg
 
 
-PROFILES = ("paper", "cpu")
-
-
 def scaled_profile(geometry_iterations: int, total_iterations: int) -> TrainConfig:
     """The paper's schedule in proportion for a geometry phase of ``geometry_iterations``
     (densification, downscaling, opacity resets, SH steps, GoF regularisers all scale with it)
@@ -108,35 +108,100 @@ def scaled_profile(geometry_iterations: int, total_iterations: int) -> TrainConf
     cfg.geometry.regularize_from = int(geometry_iterations * 2 / 3)
     cfg.total_iterations = total_iterations
     cfg.geometry.densify.max_gaussians = 150_000
-    cfg.features.lr_encoders = 3e-3  # see profile("cpu")
+    cfg.features.lr_encoders = 3e-3  # see the cpu profile
     return cfg
 
 
-def profile(name: str) -> TrainConfig:
-    """The named profile's config (see the module docstring)."""
-    if name == "paper":
-        return TrainConfig()
-    if name == "cpu":
-        # The geometry phase is one fifth of the paper's. The GoF regularisers start two thirds
-        # into it instead of at its end, so that a geometry-only run is GoF-regularised too
-        # (the paper switches them on together with the feature losses, at 15k of 50k).
-        # The joint phase is 1k iterations, not 7k in proportion: a joint step costs ~10
-        # geometry steps on a CPU (~2 s on fox at 135x240 with 70k Gaussians, 2 threads: two
-        # triplane encodings of every Gaussian with backward, four renders, two encoder passes)
-        # and the phase must fit 40 minutes. The triplanes are 128 / 512 instead of 256 / 1024:
-        # at 1/8 resolution a 1024^2 plane is finer than any Gaussian's footprint, and Adam and
-        # the TV term over 53M plane cells alone cost ~0.8 s per step here (13M cells: ~0.2 s).
-        # The encoders' learning rate is 3e-3, not the paper's 1e-4: the paper fine-tunes on
-        # top of DINOv2 over 35k joint iterations; here the offline conv backbone (and, with
-        # either backbone, the projection, ConvNeXt and segmentation heads) learn from scratch
-        # in 1k. On fox after 250 joint iterations the coarse / fine label agreement on the
-        # query views was 13 % / 18 % at 1e-4, 42 % / 42 % at 1e-3 and 47 % / 42 % at 3e-3
-        # (cosine .64 / .68 -> .79 / .79), with a lower, steady loss at 3e-3
-        # (benchmarks/results/features_lr_sweep.json); after the full 1000: 70.9 % / 57.0 %
-        # (features.md; 31.8 % / 40.7 % at 1e-4).
-        cfg = scaled_profile(3_000, 4_000)
-        cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
-        return cfg
-    from gsffs.errors import InputError
+TRAIN_PROFILES: Profiles[TrainConfig] = Profiles("training profile")
 
-    raise InputError(f"unknown profile {name!r}; choose one of {PROFILES}")
+
+@TRAIN_PROFILES.register("cpu", "a 2-core CPU: fox at 1/8 resolution in about an hour")
+def _cpu() -> TrainConfig:
+    # The schedule and its deviations from the paper (geometry phase one fifth of the
+    # paper's, GoF regularisers from two thirds into it, a 1k-iteration joint phase,
+    # 128 / 512 triplanes, encoders at 3e-3) are argued in docs/method.md §6.
+    cfg = scaled_profile(3_000, 4_000)
+    cfg.features.coarse_resolution, cfg.features.fine_resolution = 128, 512
+    return cfg
+
+
+@TRAIN_PROFILES.register("paper", "the paper's schedule (50k iterations; a GPU's work)")
+def _paper() -> TrainConfig:
+    return TrainConfig()
+
+
+def _room(geometry_iterations: int, total_iterations: int, overrides: dict) -> TrainConfig:
+    return apply_overrides(scaled_profile(geometry_iterations, total_iterations), overrides)
+
+
+# The generated room (gsffs demo, the privacy audit's scene family), one profile per size of
+# gsffs.data.synthetic_room.ROOMS (same names after "room-"). Short schedules densify
+# every few iterations and skip opacity resets (at this length a reset has no time to
+# recover; it collapsed the scene).
+_ROOM_QUICK = {
+    "geometry.render_mode": "ewa",
+    "geometry.downscale_until": 100,
+    "geometry.densify_from": 50,
+    "geometry.densify_interval": 50,
+    "geometry.densify_interval_late": 50,
+    "geometry.densify_until": 250,
+    "geometry.opacity_reset_interval": 100_000,
+    "geometry.sh_degree_interval": 100,
+    "geometry.densify.max_gaussians": 12_000,
+    "features.coarse_resolution": 64,
+    "features.fine_resolution": 128,
+    "features.num_pairs": 512,
+    "checkpoint_interval": 200,
+    "preview_interval": 0,
+}
+
+
+@TRAIN_PROFILES.register("room-full", "the generated room of gsffs demo (about 10 minutes)")
+def _room_full() -> TrainConfig:
+    return _room(
+        1000,
+        1500,
+        {
+            "geometry.render_mode": "ewa",
+            "geometry.downscale_until": 250,
+            "geometry.densify_from": 100,
+            "geometry.densify_interval": 100,
+            "geometry.densify_interval_late": 100,
+            "geometry.densify_until": 800,
+            "geometry.opacity_reset_interval": 100_000,
+            "geometry.sh_degree_interval": 200,
+            "geometry.densify.max_gaussians": 25_000,
+            "features.coarse_resolution": 128,
+            "features.fine_resolution": 256,
+            "checkpoint_interval": 250,
+            "preview_interval": 500,
+        },
+    )
+
+
+@TRAIN_PROFILES.register("room-quick", "the smaller room of gsffs demo --quick (a smoke test)")
+def _room_quick() -> TrainConfig:
+    return _room(300, 420, _ROOM_QUICK)
+
+
+@TRAIN_PROFILES.register("room-tiny", "the tiny room of the test suite's audit (seconds)")
+def _room_tiny() -> TrainConfig:
+    return _room(
+        60,
+        80,
+        {
+            **_ROOM_QUICK,
+            "geometry.downscale_until": 20,
+            "geometry.densify_from": 20,
+            "geometry.densify_interval": 20,
+            "geometry.densify_interval_late": 20,
+            "geometry.densify_until": 50,
+            "geometry.sh_degree_interval": 20,
+            "geometry.densify.max_gaussians": 3000,
+            "features.coarse_resolution": 16,
+            "features.fine_resolution": 32,
+            "features.num_classes": 8,
+            "features.num_pairs": 128,
+            "checkpoint_interval": 1000,
+        },
+    )

@@ -23,11 +23,14 @@ fine level at the working resolution; the MVR image is detached before it is enc
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from gsffs.data.views import View
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.encoders import sample_features
 from gsffs.model.feature_field import FeatureConfig, FeatureField
@@ -37,9 +40,8 @@ from gsffs.train.multiview import cycle_correspondences, random_nearby_pose, swa
 
 # The joint step's renders use 16-px tiles, not the rasterizer's default 8: they carry 19+K and
 # 16+K channels with backward through them, where the per-tile set-up that small tiles save
-# matters less than the work per Gaussian and tile they repeat. A/B in one process on fox (2
-# threads, 10 alternating steps): 8 px median 2.78 s, 16 px 2.37 s per joint step
-# (benchmarks/results/features_timing.json). The image is the same for any tile size.
+# matters less than the work per Gaussian and tile they repeat; the image is the same for any
+# tile size. Timings: benchmarks/results/features_timing.json ("tile_ab").
 JOINT_TILE_SIZE = 16
 
 
@@ -227,6 +229,38 @@ class JointStep:
             if cfg.use_ce:
                 terms[f"ce_{lv}"] = segmentation_ce(logits, s3d, assign)
         return terms
+
+    def losses(
+        self,
+        model,
+        rgb: torch.Tensor,
+        per_g: dict,
+        rendered: Rendered,
+        view: View,
+        filter_3d,
+        n_threads,
+        timed: Callable[[str], AbstractContextManager] = lambda section: nullcontext(),
+    ) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
+        """The joint-phase loss of one training view (``rendered`` at its pose): encode its
+        image, sample opaque pixels, find their MVR partners at a nearby pose, and weigh the
+        terms. Returns (weighted sum, the terms), (None, {}) when fewer than two pixels are
+        opaque. ``timed(section)`` times the encoders, MVR and loss parts."""
+        with timed("encoders"):
+            encoded = self.encode(view.image)
+        maps = self.level_maps(rendered, encoded)
+        pixels = self.sample(rendered, self.cfg.num_pairs)
+        if len(pixels) <= 1:
+            return None, {}
+        mvr = None
+        if self.cfg.use_mvr:
+            with timed("mvr"):  # render + encode at the nearby pose, matching
+                mvr = self.cross_view(
+                    model, rgb, per_g, view.w2c, view.camera, rendered, pixels, filter_3d, n_threads
+                )
+        with timed("losses"):
+            terms = self.terms(maps, pixels, mvr)
+            total = self.weighted(terms)
+        return total, terms
 
     def weighted(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg

@@ -24,26 +24,17 @@ def level_maps(model: SceneModel, scene: Scene, i: int) -> dict[str, dict[str, t
     field = model.features
     if field is None:
         raise ValueError("the model has no feature field")
-    g = model.gaussians
+    splats = model.splats()
     w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
     image = torch.from_numpy(scene.load_image(i))
     enc = field.encoders(image.permute(2, 0, 1)[None])
     stride = field.encoders.coarse_stride
     out = {}
-    for lv in field.cfg.levels:
-        feats = field.gaussian_features(lv, g.means, g.scales, g.unit_quats)
+    for lv in model.levels:
+        feats = model.level_channels(lv)
         scores = field.prototypes[lv].soft_assign(feats)
         cam = scene.cameras[i].at_stride(stride) if lv == "coarse" else scene.cameras[i]
-        r = rasterize(
-            g.means,
-            g.unit_quats,
-            g.scales,
-            g.opacities,
-            torch.cat([feats, scores], 1),
-            w2c,
-            cam,
-            filter_3d=model.filter_3d,
-        )
+        r = rasterize(*splats, torch.cat([feats, scores], 1), w2c, cam)
         d = feats.shape[1]
         h, w = r.alpha.shape
         out[lv] = {

@@ -1,6 +1,12 @@
-"""Training losses. Photometric terms here follow 3DGS / GoF: 0.8 L1 + 0.2 (1 - SSIM)."""
+"""Training losses, every term the trainer and the joint phase add up.
+
+Photometric terms follow 3DGS / GoF: 0.8 L1 + 0.2 (1 - SSIM); the depth prior is an L1 on
+the rendered depth; the GoF regularisers are depth distortion and depth-normal consistency.
+"""
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -58,6 +64,17 @@ def photometric_loss(
     return (1 - lambda_dssim) * l1 + lambda_dssim * (1 - ssim(render, target))
 
 
+def depth_loss(
+    depth: torch.Tensor, target: torch.Tensor, alpha: torch.Tensor
+) -> torch.Tensor | None:
+    """Depth prior: mean |rendered - measured| depth [H, W] where the measurement is valid
+    (finite) and the render opaque (alpha > 0.5); None when no pixel qualifies."""
+    valid = torch.isfinite(target) & (alpha.detach() > 0.5)
+    if not valid.any():
+        return None
+    return (depth[valid] - target[valid]).abs().mean()
+
+
 def psnr(render: torch.Tensor, target: torch.Tensor) -> float:
     mse = torch.mean((render.detach().clamp(0, 1) - target) ** 2)
     return float(-10 * torch.log10(mse.clamp(min=1e-12)))
@@ -93,8 +110,6 @@ def sinkhorn(scores: torch.Tensor, eps: float = 1.0, iterations: int = 10) -> to
     labels are balanced well before that). ``Q * N`` is each row's assignment
     distribution. Differentiable as written; callers that want no gradient use no_grad.
     """
-    import math  # local: this section is appended to the module, its header is left alone
-
     n, k = scores.shape
     log_q = scores / eps
     log_q = log_q - torch.logsumexp(log_q.reshape(-1), 0)
@@ -175,6 +190,12 @@ def segmentation_ce(
 
 
 # ---- GoF geometry regularisers -------------------------------------------------------------
+
+
+def distortion_loss(distortion: torch.Tensor) -> torch.Tensor:
+    """GoF's depth-distortion term: the mean of the per-pixel distortion map the renderer
+    gives (gsffs.render, GoF mode)."""
+    return distortion.mean()
 
 
 def depth_to_normal(

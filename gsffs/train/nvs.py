@@ -17,19 +17,14 @@ def render_image(
     model: SceneModel, scene: Scene, i: int, n_threads: int | None = None
 ) -> RenderOutput:
     """Render image i of ``scene`` (its pose and working-resolution camera) from ``model``."""
-    g = model.gaussians
     w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
     center = -(w2c[:3, :3].T @ w2c[:3, 3])
     with torch.no_grad():
         return rasterize(
-            g.means,
-            g.unit_quats,
-            g.scales,
-            g.opacities,
-            g.colors(center),
+            *model.splats(),
+            model.colors(center),
             w2c,
             scene.cameras[i],
-            filter_3d=model.filter_3d,
             n_threads=n_threads,
             mode=model.render_mode,
         )

@@ -22,7 +22,6 @@ import math
 import time
 from collections import defaultdict
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,97 +30,33 @@ import torch
 from gsffs.atomic import write_text_atomic
 from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.configs import to_dict
-from gsffs.data import Scene
 from gsffs.data.depth_points import points_from_depth
+from gsffs.data.scene import Scene
 from gsffs.data.triangulate import ensure_points
+from gsffs.data.views import View, camera_extent, downscale_views, load_views
 from gsffs.errors import InputError
-from gsffs.geometry.camera import PinholeCamera
-from gsffs.model.densify import DensifyStats, densify_and_prune, reset_opacity
+from gsffs.model.appearance import AppearanceEmbedding
+from gsffs.model.densify import DensifyStep, DensifyStrategy
 from gsffs.model.feature_field import FeatureField
 from gsffs.model.filter3d import compute_3d_filter
 from gsffs.model.gaussians import GaussianModel
 from gsffs.render import rasterize
 from gsffs.threads import set_threads
 from gsffs.train.config import TrainConfig
-from gsffs.train.features import JointStep
-from gsffs.train.losses import depth_normal_loss, photometric_loss, psnr
+from gsffs.train.features import JointStep, Rendered
+from gsffs.train.losses import (
+    depth_loss,
+    depth_normal_loss,
+    distortion_loss,
+    photometric_loss,
+    psnr,
+)
 
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
 
 
 class TrainingError(RuntimeError):
     """Training cannot go on (e.g. the loss stays NaN); the message says why."""
-
-
-@dataclass
-class View:
-    """One training image at one resolution, cached in memory."""
-
-    index: int
-    image: torch.Tensor  # [H, W, 3] float32
-    camera: PinholeCamera
-    w2c: torch.Tensor  # [4, 4] float32
-    center: torch.Tensor  # [3]
-    depth: torch.Tensor | None  # [H, W] metres, NaN invalid
-    mask: torch.Tensor | None  # [H, W] bool
-
-
-def _resize(img: np.ndarray, factor: int, nearest: bool = False) -> np.ndarray:
-    import cv2
-
-    h, w = img.shape[:2]
-    size = (max(1, w // factor), max(1, h // factor))
-    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
-    return cv2.resize(img, size, interpolation=interp)
-
-
-def load_views(scene: Scene, indices: list[int], factor: int = 1) -> list[View]:
-    """The images of ``indices``, downscaled by an integer ``factor``, as tensors."""
-    views = []
-    for i in indices:
-        img = scene.load_image(i)
-        cam = scene.cameras[i]
-        depth = scene.load_depth(i) if scene.has_depth else None
-        mask = scene.load_mask(i) if scene.has_masks else None
-        if factor > 1:
-            img = _resize(img, factor)
-            cam = cam.scaled(img.shape[1], img.shape[0])
-            if depth is not None:
-                depth = _resize(depth, factor, nearest=True)
-            if mask is not None:
-                mask = _resize(mask.astype(np.uint8), factor, nearest=True).astype(bool)
-        w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
-        center = -(w2c[:3, :3].T @ w2c[:3, 3])
-        views.append(
-            View(
-                i,
-                torch.from_numpy(np.ascontiguousarray(img)),
-                cam,
-                w2c,
-                center,
-                None if depth is None else torch.from_numpy(depth),
-                None if mask is None else torch.from_numpy(mask),
-            )
-        )
-    return views
-
-
-def camera_extent(scene: Scene, indices: list[int]) -> float:
-    """3DGS's scene extent: 1.1 x the largest distance of a camera center from their mean."""
-    c = scene.centers[indices]
-    return float(1.1 * np.linalg.norm(c - c.mean(0), axis=1).max()) or 1.0
-
-
-class AppearanceEmbedding(torch.nn.Module):
-    """Per-training-image affine colour transform (training only): rgb' = A rgb + b."""
-
-    def __init__(self, n_images: int) -> None:
-        super().__init__()
-        self.matrix = torch.nn.Parameter(torch.eye(3).repeat(n_images, 1, 1))
-        self.bias = torch.nn.Parameter(torch.zeros(n_images, 3))
-
-    def forward(self, rgb: torch.Tensor, image_slot: int) -> torch.Tensor:
-        return rgb @ self.matrix[image_slot].T + self.bias[image_slot]
 
 
 class Trainer:
@@ -146,6 +81,18 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         self.extent = camera_extent(scene, self.indices)
+        g = self.g
+        self.strategy = DensifyStrategy(
+            g.densify,
+            self.extent,
+            densify_from=g.densify_from,
+            densify_until=g.densify_until,
+            densify_interval=g.densify_interval,
+            densify_interval_late=g.densify_interval_late,
+            densify_late_from=g.densify_late_from,
+            opacity_reset_interval=g.opacity_reset_interval,
+            generator=self.generator,
+        )
         self.iteration = 0
         self.bad_steps = 0
         # Wall seconds per part of a step (render / encoders / mvr / losses / backward / update),
@@ -180,7 +127,7 @@ class Trainer:
         n_slots = len(self.indices) if self.g.appearance_embedding else 0
         self.appearance = AppearanceEmbedding(n_slots) if n_slots else None
         self.optimizer = self._make_optimizer()
-        self.stats = DensifyStats(len(self.model))
+        self.strategy.initialize_state(len(self.model))
         self.update_filter()
 
     def _make_optimizer(self) -> torch.optim.Adam:
@@ -255,8 +202,12 @@ class Trainer:
         )
 
     def views(self, factor: int) -> list[View]:
+        """The mapping views at the working resolution / ``factor`` (cached)."""
         if factor not in self._views:
-            self._views[factor] = load_views(self.scene, self.indices, factor)
+            if factor == 1:
+                self._views[1] = load_views(self.scene, self.indices)
+            else:
+                self._views[factor] = downscale_views(self.views(1), factor)
         return self._views[factor]
 
     # ---- schedule -------------------------------------------------------------------------
@@ -266,17 +217,16 @@ class Trainer:
         lr0, lr1 = self.g.lr_means * self.extent, self.g.lr_means_final * self.extent
         return math.exp((1 - t) * math.log(lr0) + t * math.log(lr1))
 
+    def _set_means_lr(self, it: int) -> None:
+        for group in self.optimizer.param_groups:
+            if group["name"] == "means":
+                group["lr"] = self._means_lr(it)
+
     def _next_slot(self) -> int:
+        """The next training image (its slot in ``indices``): a fresh permutation per epoch."""
         if not self._order:
             self._order = torch.randperm(len(self.indices), generator=self.generator).tolist()
         return self._order.pop()
-
-    def _densify_interval(self, it: int) -> int:
-        return (
-            self.g.densify_interval
-            if it < self.g.densify_late_from
-            else self.g.densify_interval_late
-        )
 
     # ---- one step -------------------------------------------------------------------------
     @contextmanager
@@ -304,137 +254,116 @@ class Trainer:
         return self._rasterize(self.model.colors(view.center, sh_degree), view)
 
     def step(self) -> dict[str, float]:
-        it = self.iteration
-        g = self.g
+        """One iteration: pick a view, render it, losses, backward, optimiser and densification
+        steps. Returns the loss terms (floats)."""
+        it, g = self.iteration, self.g
         if self.in_joint_phase and self.features is None:
             self.init_features()
-        factor = g.downscale if it < g.downscale_until else 1
         slot = self._next_slot()
-        view = self.views(factor)[slot]
-        sh_degree = min(it // g.sh_degree_interval, g.sh_degree)
-        for group in self.optimizer.param_groups:
-            if group["name"] == "means":
-                group["lr"] = self._means_lr(it)
+        view = self.views(g.downscale if it < g.downscale_until else 1)[slot]
+        self._set_means_lr(it)
 
-        n_threads = self.cfg.n_threads or None
         with self._timed("render"):
-            colors = self.model.colors(view.center, sh_degree)
-            if self.joint is not None:
+            colors = self.model.colors(view.center, min(it // g.sh_degree_interval, g.sh_degree))
+            if self.joint is not None:  # RGB and the feature levels in the same passes
                 per_g = self.joint.per_gaussian(self.model)
-                rendered = self.joint.render(
-                    self.model,
-                    colors,
-                    per_g,
-                    view.w2c,
-                    view.camera,
-                    self.filter_3d,
-                    n_threads,
-                    g.render_mode,
-                )
+                rendered = self._render_joint(colors, per_g, view)
                 out = rendered.full
             else:
                 out = self._rasterize(colors, view)
-        with self._timed("losses"):  # photometric, depth prior, GoF terms
-            rgb = out.render[..., :3]
-            if self.appearance is not None:
-                rgb = self.appearance(rgb, slot)
-            loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
-            terms = {"rgb": float(loss.detach())}
-            if view.depth is not None and g.lambda_depth > 0:
-                valid = torch.isfinite(view.depth) & (out.alpha.detach() > 0.5)
-                if valid.any():
-                    d_loss = (out.depth[valid] - view.depth[valid]).abs().mean()
-                    loss = loss + g.lambda_depth * d_loss
-                    terms["depth"] = float(d_loss.detach())
-            if "distortion" in out.extras and it >= g.regularize_from:
-                dist = out.extras["distortion"].mean()
-                normal = depth_normal_loss(
-                    out.extras["normals"], out.median_depth, view.camera, out.alpha
-                )
-                loss = loss + g.lambda_distortion * dist + g.lambda_normal * normal
-                terms["distortion"], terms["normal"] = float(dist.detach()), float(normal.detach())
+        with self._timed("losses"):
+            loss, terms, rgb = self._geometry_losses(out, view, slot, it)
         if self.joint is not None:
-            f = self.cfg.features
-            with self._timed("encoders"):
-                encoded = self.joint.encode(view.image)
-            maps = self.joint.level_maps(rendered, encoded)
-            pixels = self.joint.sample(rendered, f.num_pairs)
-            if len(pixels) > 1:
-                mvr = None
-                if f.use_mvr:
-                    with self._timed("mvr"):  # render + encode at the nearby pose, matching
-                        mvr = self.joint.cross_view(
-                            self.model,
-                            colors,
-                            per_g,
-                            view.w2c,
-                            view.camera,
-                            rendered,
-                            pixels,
-                            self.filter_3d,
-                            n_threads,
-                        )
-                with self._timed("losses"):
-                    feature_terms = self.joint.terms(maps, pixels, mvr)
-                    loss = loss + self.joint.weighted(feature_terms)
-                terms.update({k: float(v.detach()) for k, v in feature_terms.items()})
+            joint_loss, joint_terms = self.joint.losses(
+                self.model,
+                colors,
+                per_g,
+                rendered,
+                view,
+                self.filter_3d,
+                self.cfg.n_threads or None,
+                timed=self._timed,
+            )
+            if joint_loss is not None:
+                loss = loss + joint_loss
+            terms.update({k: float(v.detach()) for k, v in joint_terms.items()})
 
         if not torch.isfinite(loss):
-            self.optimizer.zero_grad(set_to_none=True)
-            self.bad_steps += 1
-            if self.bad_steps >= MAX_BAD_STEPS:
-                raise TrainingError(
-                    f"the loss was NaN/Inf for {self.bad_steps} consecutive steps (last at "
-                    f"iteration {it}); the last good checkpoint is in "
-                    f"{self.run_dir / 'checkpoints'}"
-                )
-            self.iteration += 1
-            return {"skipped": 1.0, **terms}
+            return self._skip_step(terms)
         self.bad_steps = 0
         with self._timed("backward"):
             loss.backward()
 
         with self._timed("update"):  # Adam, prototypes, densification, 3D filter
-            with torch.no_grad():
-                if it < g.densify_until:
-                    grad = out.means2d_grad()
-                    if grad is not None:
-                        self.stats.update(grad, out.radii, out.width, out.height)
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
             if self.joint is not None:
                 self.joint.update_prototypes(per_g)
-
-            it1 = it + 1
-            if g.densify_from <= it1 < g.densify_until and it1 % self._densify_interval(it1) == 0:
-                prune_large = it1 > g.opacity_reset_interval
-                old_means = self.model.means.detach().clone()
-                # Right after an opacity reset every opacity is low: give them one interval to
-                # recover before pruning by opacity (3DGS's 100 iterations at the paper's scale).
-                last_reset = (it1 - 1) // g.opacity_reset_interval * g.opacity_reset_interval
-                recovered = last_reset == 0 or it1 - last_reset > self._densify_interval(it1)
-                densify_and_prune(
-                    self.model,
-                    self.optimizer,
-                    self.stats,
-                    g.densify,
-                    self.extent,
-                    prune_large,
-                    self.generator,
-                    prune_transparent=recovered,
-                )
-                if self.features is not None:  # densified in the joint phase: carry labels over
-                    for protos in self.features.prototypes.values():
-                        protos.relabel(self.model.means.detach(), old_means)
-                self.update_filter()
-            elif it1 % 100 == 0 and it1 >= g.densify_until:
-                self.update_filter()  # GoF keeps the filter current after densification ends
-            if it1 < g.densify_until and it1 % g.opacity_reset_interval == 0:
-                reset_opacity(self.model, self.optimizer, g.densify.opacity_reset_value)
-        self.iteration = it1
+            self._after_densify(
+                self.strategy.step_post_backward(self.model, self.optimizer, it, out)
+            )
+        self.iteration = it + 1
         terms["loss"] = float(loss.detach())
         terms["psnr"] = psnr(rgb, view.image)
         return terms
+
+    def _render_joint(self, colors: torch.Tensor, per_g: dict, view: View) -> Rendered:
+        return self.joint.render(
+            self.model,
+            colors,
+            per_g,
+            view.w2c,
+            view.camera,
+            self.filter_3d,
+            self.cfg.n_threads or None,
+            self.g.render_mode,
+        )
+
+    def _geometry_losses(
+        self, out, view: View, slot: int, it: int
+    ) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+        """Photometric loss, depth prior, GoF regularisers: (loss, terms, the compared RGB)."""
+        g = self.g
+        rgb = out.render[..., :3]
+        if self.appearance is not None:
+            rgb = self.appearance(rgb, slot)
+        loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
+        terms = {"rgb": float(loss.detach())}
+        if view.depth is not None and g.lambda_depth > 0:
+            d_loss = depth_loss(out.depth, view.depth, out.alpha)
+            if d_loss is not None:
+                loss = loss + g.lambda_depth * d_loss
+                terms["depth"] = float(d_loss.detach())
+        if "distortion" in out.extras and it >= g.regularize_from:
+            dist = distortion_loss(out.extras["distortion"])
+            normal = depth_normal_loss(
+                out.extras["normals"], out.median_depth, view.camera, out.alpha
+            )
+            loss = loss + g.lambda_distortion * dist + g.lambda_normal * normal
+            terms["distortion"], terms["normal"] = float(dist.detach()), float(normal.detach())
+        return loss, terms, rgb
+
+    def _skip_step(self, terms: dict[str, float]) -> dict[str, float]:
+        """A non-finite loss: apply nothing, count it, stop after MAX_BAD_STEPS in a row."""
+        self.optimizer.zero_grad(set_to_none=True)
+        self.bad_steps += 1
+        if self.bad_steps >= MAX_BAD_STEPS:
+            raise TrainingError(
+                f"the loss was NaN/Inf for {self.bad_steps} consecutive steps (last at "
+                f"iteration {self.iteration}); the last good checkpoint is in "
+                f"{self.run_dir / 'checkpoints'}"
+            )
+        self.iteration += 1
+        return {"skipped": 1.0, **terms}
+
+    def _after_densify(self, done: DensifyStep) -> None:
+        """What a densification step leaves to the trainer (the strategy already fixed Adam's
+        state): carry the prototype labels over to the new Gaussians, refresh the 3D filter."""
+        if done.densified and self.features is not None:
+            for protos in self.features.prototypes.values():
+                protos.relabel(self.model.means.detach(), done.old_means)
+        if done.refresh_filter:
+            self.update_filter()
 
     # ---- checkpoints ----------------------------------------------------------------------
     @property
@@ -456,10 +385,8 @@ class Trainer:
                 tensors[f"adam.{key}.exp_avg_sq"] = state["exp_avg_sq"].contiguous()
                 steps[key] = float(state["step"])
         if self.appearance is not None:
-            tensors["appearance.matrix"] = self.appearance.matrix.detach().contiguous()
-            tensors["appearance.bias"] = self.appearance.bias.detach().contiguous()
-        for name in ("grad_sum", "abs_grad_sum", "count", "max_radius"):
-            tensors[f"densify.{name}"] = getattr(self.stats, name).contiguous()
+            tensors.update(self.appearance.tensors())
+        tensors.update(self.strategy.state_tensors())
         tensors["rng.generator"] = self.generator.get_state()
         tensors["rng.torch"] = torch.get_rng_state()
         meta = {
@@ -478,12 +405,7 @@ class Trainer:
         tensors, meta = load_checkpoint(self.checkpoint_path)
         self.model = GaussianModel.from_tensors(tensors)
         self.filter_3d = tensors["filter_3d"]
-        self.appearance = None
-        if "appearance.matrix" in tensors:
-            self.appearance = AppearanceEmbedding(tensors["appearance.matrix"].shape[0])
-            with torch.no_grad():
-                self.appearance.matrix.copy_(tensors["appearance.matrix"])
-                self.appearance.bias.copy_(tensors["appearance.bias"])
+        self.appearance = AppearanceEmbedding.from_tensors(tensors)
         self.features, self.joint = None, None
         if "features" in meta:
             self.features = FeatureField.from_tensors(tensors, meta["features"])
@@ -500,9 +422,7 @@ class Trainer:
                         "exp_avg": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg"]),
                         "exp_avg_sq": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg_sq"]),
                     }
-        self.stats = DensifyStats(len(self.model))
-        for name in ("grad_sum", "abs_grad_sum", "count", "max_radius"):
-            setattr(self.stats, name, tensors[f"densify.{name}"].clone())
+        self.strategy.load_state_tensors(tensors)
         self.generator.set_state(tensors["rng.generator"])
         torch.set_rng_state(tensors["rng.torch"])
         self.iteration = int(meta["iteration"])

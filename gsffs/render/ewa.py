@@ -1,4 +1,4 @@
-"""Fast CPU rasterize-to-pixels: numba kernels wrapped in a ``torch.autograd.Function``.
+"""EWA host glue: the numba kernels (``kernels_ewa``) behind a ``torch.autograd.Function``.
 
 :func:`rasterize_to_pixels` has the signature and semantics of
 :func:`gsffs.render.reference.rasterize_to_pixels_reference` (see that module for the exact
@@ -19,13 +19,13 @@ The module function :func:`count_pairs` gives the same forward figure without gr
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import torch
 from torch import Tensor
 
-from gsffs.render import _numba_kernels as K
+from gsffs.render import kernels_ewa as K
+from gsffs.render.binning import TileBins
+from gsffs.render.kernels_common import as_numpy, entry_buffers, sum_entries
 from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
 from gsffs.threads import numba_threads
 
@@ -37,23 +37,11 @@ _CONSTS = {
 }
 
 
-def _np(x: Tensor) -> np.ndarray:
-    return x.detach().contiguous().numpy()
-
-
 def _forward_numpy(
-    means2d,
-    conics,
-    opacities,
-    colors,
-    background,
-    tile_offsets,
-    flatten_ids,
-    width,
-    height,
-    tile_size,
+    means2d, conics, opacities, colors, background, tile_offsets, flatten_ids, bins: TileBins
 ):
     """Run the forward kernel on numpy arrays; returns numpy outputs and the pair count."""
+    width, height, tile_size = bins.width, bins.height, bins.tile_size
     dtype = colors.dtype
     n_ch = colors.shape[1]
     tiles_x = (width + tile_size - 1) // tile_size
@@ -85,19 +73,9 @@ def _forward_numpy(
     return render, t_final, last, median, int(tile_pairs.sum())
 
 
-def _prepare(
-    means2d,
-    conics,
-    opacities,
-    colors,
-    background,
-    tile_offsets,
-    flatten_ids,
-    width,
-    height,
-    tile_size,
-):
+def _prepare(means2d, conics, opacities, colors, background, bins: TileBins):
     """Validate shapes and convert to the contiguous numpy arrays the kernels take."""
+    tile_offsets, flatten_ids, width, height, tile_size = bins
     dtype = colors.dtype
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"colors must be float32 or float64, got {dtype}")
@@ -117,47 +95,11 @@ def _prepare(
             f"tile_offsets must have {tiles_x * tiles_y + 1} entries for a {width}x{height} "
             f"image in tiles of {tile_size}, got {tuple(tile_offsets.shape)}"
         )
-    arrays = [_np(x) for x in (means2d, conics, opacities, colors)]
-    bg = np.zeros(n_ch, arrays[0].dtype) if background is None else _np(background)
-    offs = np.ascontiguousarray(_np(tile_offsets), dtype=np.int64)
-    ids = np.ascontiguousarray(_np(flatten_ids), dtype=np.int32)
+    arrays = [as_numpy(x) for x in (means2d, conics, opacities, colors)]
+    bg = np.zeros(n_ch, arrays[0].dtype) if background is None else as_numpy(background)
+    offs = np.ascontiguousarray(as_numpy(tile_offsets), dtype=np.int64)
+    ids = np.ascontiguousarray(as_numpy(flatten_ids), dtype=np.int32)
     return (*arrays, bg, offs, ids)
-
-
-# Per-thread scratch memory for the entry rows of the backward kernels (see _entry_buffers).
-_WORKSPACE = threading.local()
-_WORKSPACE_GROWTH = 1.25
-
-
-def _entry_buffers(n_entries: int, n_cols: int, dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Per intersection entry, a gradient row for a backward kernel and its written flag.
-
-    The kernels fill (and flag) only the rows of entries that reach a pixel with a gradient,
-    and :func:`_sum_entries` reads only flagged rows, so the big array is not zeroed. Nor is
-    it allocated per call: the rows are a view into a per-thread workspace that grows to the
-    largest size asked for (x1.25) and is kept. A fresh array of this size (44 MiB for a fox
-    label render, 122 MiB at the render benchmark's quick point) lies above the allocator's
-    mmap threshold, so the OS maps and faults in its pages anew on every backward: 5-12 % of
-    that quick point's forward + backward here, with occasional 3-5x outliers (one-process
-    A/B, see the commit). Stale rows from an earlier call are never read (the flags are fresh
-    zeros).
-    """
-    dtype = np.dtype(dtype)
-    nbytes = n_entries * n_cols * dtype.itemsize
-    buf = getattr(_WORKSPACE, "buffer", None)
-    if buf is None or buf.nbytes < nbytes:
-        buf = np.empty(int(nbytes * _WORKSPACE_GROWTH) + 64, np.uint8)
-        _WORKSPACE.buffer = buf
-    rows = buf[:nbytes].view(dtype).reshape(n_entries, n_cols)
-    return rows, np.zeros(n_entries, np.uint8)
-
-
-def _sum_entries(
-    entry_grads: np.ndarray, written: np.ndarray, flatten_ids: np.ndarray, out: np.ndarray
-) -> None:
-    """out[g] += the written entry rows of Gaussian g, in a fixed order (deterministic)."""
-    offsets, order = K.group_entries_by_id(flatten_ids, out.shape[0])
-    K.reduce_entries(entry_grads, written, offsets, order, out)
 
 
 class _RasterizeToPixels(torch.autograd.Function):
@@ -169,33 +111,18 @@ class _RasterizeToPixels(torch.autograd.Function):
         opacities,
         colors,
         background,
-        tile_offsets,
-        flatten_ids,
-        width,
-        height,
-        tile_size,
+        bins,
         n_threads,
         stats,
     ):
-        arrays = _prepare(
-            means2d,
-            conics,
-            opacities,
-            colors,
-            background,
-            tile_offsets,
-            flatten_ids,
-            width,
-            height,
-            tile_size,
-        )
+        arrays = _prepare(means2d, conics, opacities, colors, background, bins)
         with numba_threads(n_threads):
-            render, t_final, last, median, pairs = _forward_numpy(*arrays, width, height, tile_size)
+            render, t_final, last, median, pairs = _forward_numpy(*arrays, bins)
         if stats is not None:
             stats["pairs"] = pairs
         t_final_t = torch.from_numpy(t_final)
         ctx.arrays = arrays
-        ctx.geometry = (width, height, tile_size, n_threads)
+        ctx.geometry = (bins.width, bins.height, bins.tile_size, n_threads)
         ctx.stats = stats
         ctx.has_background = background is not None
         ctx.save_for_backward(t_final_t, torch.from_numpy(last))
@@ -214,12 +141,12 @@ class _RasterizeToPixels(torch.autograd.Function):
             v_render = torch.zeros((height, width, n_ch), dtype=t_final_t.dtype)
         if v_alpha is None:
             v_alpha = torch.zeros((height, width), dtype=t_final_t.dtype)
-        v_render_np = _np(v_render.to(t_final_t.dtype))
-        v_alpha_np = _np(v_alpha.to(t_final_t.dtype))
+        v_render_np = as_numpy(v_render.to(t_final_t.dtype))
+        v_alpha_np = as_numpy(v_alpha.to(t_final_t.dtype))
         grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
         with numba_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                entry_grads, written = _entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
+                entry_grads, written = entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
                 K.backward_kernel(
                     means2d,
                     conics,
@@ -239,7 +166,7 @@ class _RasterizeToPixels(torch.autograd.Function):
                     entry_grads,
                     written,
                 )
-                _sum_entries(entry_grads, written, ids, grads)
+                sum_entries(entry_grads, written, ids, grads)
         if ctx.stats is not None:
             active = (v_render != 0).any(-1) | (v_alpha != 0)  # as the kernel skips the rest
             ctx.stats["pairs_backward"] = int(last_t[active].sum())
@@ -256,10 +183,6 @@ class _RasterizeToPixels(torch.autograd.Function):
             None,
             None,
             None,
-            None,
-            None,
-            None,
-            None,
         )
 
 
@@ -268,11 +191,7 @@ def rasterize_to_pixels(
     conics: Tensor,
     opacities: Tensor,
     colors: Tensor,
-    tile_offsets: Tensor,
-    flatten_ids: Tensor,
-    width: int,
-    height: int,
-    tile_size: int = 16,
+    bins: TileBins,
     background: Tensor | None = None,
     n_threads: int | None = None,
     stats: dict | None = None,
@@ -280,11 +199,11 @@ def rasterize_to_pixels(
     """Blend [N, C] ``colors`` into an [H, W, C] map with the numba CPU kernels.
 
     Same arguments, semantics and outputs as ``rasterize_to_pixels_reference``: returns
-    (render [H, W, C], alpha [H, W], median_ids [H, W] int64). ``tile_offsets``
-    [n_tiles + 1] (int32/int64) and ``flatten_ids`` [M] (int32/int64) list each tile's
-    Gaussians front to back, tiles row-major. The float inputs are cast to ``colors``'
-    dtype (float32 fast path, or float64). Differentiable in means2d, conics, opacities,
-    colors and background (dL/dbg = sum over pixels of T_final * dL/drender).
+    (render [H, W, C], alpha [H, W], median_ids [H, W] int64). ``bins`` lists each tile's
+    Gaussians front to back (``tile_offsets`` and ``flatten_ids`` int32 or int64). The float
+    inputs are cast to ``colors``' dtype (float32 fast path, or float64). Differentiable in
+    means2d, conics, opacities, colors and background (dL/dbg = sum over pixels of
+    T_final * dL/drender).
 
     ``n_threads`` sets numba's thread count for this call (forward and backward),
     restored afterwards; ``None`` keeps the current one. ``stats``, when a dict, receives
@@ -301,43 +220,26 @@ def rasterize_to_pixels(
         opacities,
         colors,
         background,
-        tile_offsets,
-        flatten_ids,
-        int(width),
-        int(height),
-        int(tile_size),
+        _int_geometry(bins),
         n_threads,
         stats,
     )
 
 
-def count_pairs(
-    means2d,
-    conics,
-    opacities,
-    tile_offsets,
-    flatten_ids,
-    width: int,
-    height: int,
-    tile_size: int = 16,
-    n_threads: int | None = None,
-) -> int:
+def count_pairs(means2d, conics, opacities, bins: TileBins, n_threads: int | None = None) -> int:
     """(pixel, Gaussian) pairs the forward pass evaluates for this input (see module doc)."""
     colors = torch.zeros((means2d.shape[0], 1), dtype=means2d.dtype)
     if colors.dtype not in (torch.float32, torch.float64):
         colors = colors.float()
     means2d, conics, opacities = (x.to(colors.dtype) for x in (means2d, conics, opacities))
-    arrays = _prepare(
-        means2d,
-        conics,
-        opacities,
-        colors,
-        None,
-        tile_offsets,
-        flatten_ids,
-        width,
-        height,
-        tile_size,
-    )
+    bins = _int_geometry(bins)
+    arrays = _prepare(means2d, conics, opacities, colors, None, bins)
     with numba_threads(n_threads):
-        return _forward_numpy(*arrays, width, height, tile_size)[-1]
+        return _forward_numpy(*arrays, bins)[-1]
+
+
+def _int_geometry(bins: TileBins) -> TileBins:
+    """``bins`` with Python-int image and tile sizes (what the kernels are compiled for)."""
+    return bins._replace(
+        width=int(bins.width), height=int(bins.height), tile_size=int(bins.tile_size)
+    )

@@ -1,23 +1,21 @@
-"""Numba CPU kernels of rasterize-to-pixels (forward and backward); see ``rasterize_pixels``.
+"""Numba CPU kernels of the EWA rasterize-to-pixels (forward and backward); host glue ``ewa``.
 
-Layout ("tile-SIMD", docs/method.md §5): ``prange`` over tiles; inside a tile the
-Gaussians of its front-to-back list are the outer loop and the tile's pixels the inner,
-branch-free loop (selects instead of branches), so LLVM vectorises it. Per pixel the
-forward pass keeps the final transmittance and the count of list entries up to its last
-blended Gaussian; the backward pass walks back to front from there, recomputing alpha with
-the same inlined helper (:func:`_eval_alpha`) and reconstructing the transmittance by
-division, ``T_before = T_after / (1 - alpha)`` (the CUDA 3DGS design, no per-pair state).
+Layout ("tile-SIMD", docs/method.md §5, scaffolding in ``kernels_common``): ``prange`` over
+tiles; inside a tile the Gaussians of its front-to-back list are the outer loop and the
+tile's pixels the inner, branch-free loop (selects instead of branches), so LLVM vectorises
+it. Per pixel the forward pass keeps the final transmittance and the count of list entries
+up to its last blended Gaussian; the backward pass walks back to front from there,
+recomputing alpha with the same inlined helper (:func:`_eval_alpha`) and reconstructing the
+transmittance by division, ``T_before = T_after / (1 - alpha)`` (the CUDA 3DGS design, no
+per-pair state).
 
 The kernels are dtype-generic: constants come in a ``consts`` array of the input dtype
-(numba float literals are float64 and would silently promote float32 code), and
-:func:`_fexp` is a float32 polynomial exp (numba has no SVML here, so ``math.exp`` does not
-vectorise) and ``math.exp`` in float64 (used by gradcheck).
+(numba float literals are float64 and would silently promote float32 code), and the exp is
+``kernels_common.fexp``.
 
-Gradients are written per intersection entry (each entry belongs to exactly one tile, so
-the parallel tiles never race) into one [M, 6 + C] array, columns
-(mean x, mean y, conic a, b, c, opacity, colours...), then summed per Gaussian id in a
-fixed order (entries grouped by a counting sort), so results do not depend on the thread
-count.
+Gradients are written per intersection entry into one [M, 6 + C] array, columns
+(mean x, mean y, conic a, b, c, opacity, colours...), then summed per Gaussian id in a fixed
+order (``kernels_common.sum_entries``).
 """
 
 from __future__ import annotations
@@ -25,8 +23,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange, types
-from numba.extending import overload
+from numba import njit, prange
+
+from gsffs.render.kernels_common import fexp
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 C_HALF, C_ALPHA_MAX, C_ALPHA_MIN, C_T_MIN, C_ONE, C_ZERO = range(6)
@@ -38,41 +37,6 @@ def make_consts(dtype, alpha_min: float, alpha_max: float, t_min: float) -> np.n
     return np.array([0.5, alpha_max, alpha_min, t_min, 1.0, 0.0], dtype=dtype)
 
 
-def _fexp(x):  # pragma: no cover - replaced by the overload inside jitted code
-    return math.exp(x)
-
-
-@overload(_fexp, inline="always", fastmath=True)
-def _fexp_overload(x):
-    if isinstance(x, types.Float) and x.bitwidth == 32:
-
-        def impl(x):
-            # Cephes expf: exp(x) = 2^k exp(r), |r| <= ln2 / 2, degree-6 polynomial
-            # (relative error ~1e-7). The input is clamped to [-30, 88]: exp(-30) ~ 1e-13
-            # keeps opacity * exp(-sigma) far from denormals (which cost ~100 cycles each)
-            # and still far below the 1/255 alpha cut for any opacity below 1e10.
-            x = min(max(x, np.float32(-30.0)), np.float32(88.0))
-            fk = np.floor(x * np.float32(1.44269504088896341) + np.float32(0.5))
-            r = x - fk * np.float32(0.693359375) - fk * np.float32(-2.12194440e-4)
-            z = r * r
-            y = np.float32(1.9875691500e-4)
-            y = y * r + np.float32(1.3981999507e-3)
-            y = y * r + np.float32(8.3334519073e-3)
-            y = y * r + np.float32(4.1665795894e-2)
-            y = y * r + np.float32(1.6666665459e-1)
-            y = y * r + np.float32(5.0000001201e-1)
-            y = y * z + r + np.float32(1.0)
-            bits = (np.int32(fk) + np.int32(127)) << np.int32(23)
-            return y * np.int32(bits).view(np.float32)
-
-        return impl
-
-    def impl64(x):
-        return math.exp(x)
-
-    return impl64
-
-
 @njit(inline="always", fastmath=True)
 def _eval_alpha(dx, dy, a, b, c, o, half, alpha_max, alpha_min, zero):
     """(sigma, exp(-sigma), alpha) for one pair; alpha is 0 where the pair is skipped.
@@ -81,7 +45,7 @@ def _eval_alpha(dx, dy, a, b, c, o, half, alpha_max, alpha_min, zero):
     decisions (sigma < 0, alpha < 1/255) agree bit for bit.
     """
     sigma = half * (a * dx * dx + c * dy * dy) + b * dx * dy
-    g = _fexp(-sigma)
+    g = fexp(-sigma)
     alpha = min(alpha_max, o * g)
     alpha = alpha if (sigma >= zero) & (alpha >= alpha_min) else zero
     return sigma, g, alpha
@@ -263,7 +227,7 @@ def backward_kernel(
     Gaussian summed over the tile's pixels: columns mean x, mean y, conic a, b, c, opacity,
     then the C colours. Only the rows of entries that reach a pixel with a gradient are
     written, and flagged in ``out_written`` [M] (zero-initialised): the others are left as
-    they are (no zeroing of the big array, and :func:`reduce_entries` reads only the flagged).
+    they are (no zeroing of the big array, and ``reduce_entries`` reads only the flagged).
     """
     dtype = means2d.dtype
     half = consts[C_HALF]
@@ -402,33 +366,3 @@ def backward_kernel(
             out_entry_grads[j, 3] = g_b
             out_entry_grads[j, 4] = g_c
             out_entry_grads[j, 5] = g_o
-
-
-@njit(cache=True)
-def group_entries_by_id(flatten_ids, n_gaussians):
-    """Counting sort of the entries by Gaussian id: (offsets [N + 1], entry order [M])."""
-    offsets = np.zeros(n_gaussians + 1, np.int64)
-    for j in range(flatten_ids.shape[0]):
-        offsets[flatten_ids[j] + 1] += 1
-    for g in range(n_gaussians):
-        offsets[g + 1] += offsets[g]
-    pos = offsets[:-1].copy()
-    order = np.empty(flatten_ids.shape[0], np.int64)
-    for j in range(flatten_ids.shape[0]):
-        g = flatten_ids[j]
-        order[pos[g]] = j
-        pos[g] += 1
-    return offsets, order
-
-
-@njit(parallel=True, fastmath=True, cache=True)
-def reduce_entries(entry_grads, written, offsets, order, out):
-    """out[g] += sum of entry_grads over the written entries of Gaussian g (fixed order)."""
-    n_cols = entry_grads.shape[1]
-    for g in prange(out.shape[0]):
-        for e in range(offsets[g], offsets[g + 1]):
-            j = order[e]
-            if written[j] == 0:
-                continue
-            for k in range(n_cols):
-                out[g, k] += entry_grads[j, k]

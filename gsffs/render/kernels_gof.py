@@ -1,10 +1,11 @@
-"""Numba CPU kernels of the GoF ray-Gaussian rasterizer (forward and backward); see ``gof``.
+"""Numba CPU kernels of the GoF ray-Gaussian rasterizer (forward and backward); host glue ``gof``.
 
-Same layout as the EWA kernels (``_numba_kernels``, docs/method.md §5): ``prange`` over tiles,
-the tile's front-to-back list outer, its pixels inner and branch-free so LLVM vectorises
-them; per pixel the forward keeps the final transmittance and the count of entries up to
-its last blended Gaussian, and the backward walks back to front from there, recomputing
-alpha with the one inlined helper :func:`_ray_eval` and the transmittance by division.
+Same layout as the EWA kernels (``kernels_ewa``, scaffolding in ``kernels_common``,
+docs/method.md §5): ``prange`` over tiles, the tile's front-to-back list outer, its pixels
+inner and branch-free so LLVM vectorises them; per pixel the forward keeps the final
+transmittance and the count of entries up to its last blended Gaussian, and the backward
+walks back to front from there, recomputing alpha with the one inlined helper
+:func:`_ray_eval` and the transmittance by division.
 
 Per Gaussian the kernels read 20 ray-space numbers (``gof.gof_ray_params``): ``W`` (0..8,
 row-major 3x3), ``K`` (9..14, the first two columns of a 3x3, row-major 3x2), ``u``
@@ -40,7 +41,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from gsffs.render._numba_kernels import _fexp
+from gsffs.render.kernels_common import fexp
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 (
@@ -57,16 +58,21 @@ from gsffs.render._numba_kernels import _fexp
 ) = range(10)
 N_PARAMS = 20  # ray-space numbers per Gaussian: W (9), K (6), u (2), B (3)
 N_GRAD_FIXED = 21  # per-entry gradient columns before the channels: W, K, u, B, opacity
-NORMAL_EPS = 1e-7  # GoF: |M r| = sqrt(|M r|^2 + 1e-7)
 
 
 def make_consts(
-    dtype, alpha_min: float, alpha_max: float, t_min: float, near: float, far: float
+    dtype,
+    alpha_min: float,
+    alpha_max: float,
+    t_min: float,
+    near: float,
+    far: float,
+    normal_eps: float,
 ) -> np.ndarray:
     """The kernels' constants in ``dtype`` (numba float literals would be float64)."""
     ndc = far / (far - near)
     return np.array(
-        [0.5, alpha_max, alpha_min, t_min, 1.0, 0.0, near, ndc, NORMAL_EPS, 2.0], dtype=dtype
+        [0.5, alpha_max, alpha_min, t_min, 1.0, 0.0, near, ndc, normal_eps, 2.0], dtype=dtype
     )
 
 
@@ -102,7 +108,7 @@ def _ray_eval(rx, ry, g, op, half, alpha_max, alpha_min, near, zero, one):
     ainv = one / (d0 * d0 + d1 * d1 + d2 * d2)  # a > 0: W is invertible (scales >= 3e-4)
     t = -b * ainv
     q = e0 * e0 + e1 * e1 + e2 * e2
-    gv = _fexp(-half * q * ainv)
+    gv = fexp(-half * q * ainv)
     alpha = min(alpha_max, op * gv)
     alpha = alpha if (t > near) & (alpha >= alpha_min) else zero
     return d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, alpha
@@ -122,7 +128,7 @@ def _normal(g, d0, d1, d2, eps, one):
 def _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
     """True when Gaussian ``gid``'s conservative alpha >= 1/255 box misses the tile's rays.
 
-    ``bounds`` [N, 4] float64 (rx0, rx1, ry0, ry1) from ``gof._ray_bounds``: a skipped entry
+    ``bounds`` [N, 4] float64 (rx0, rx1, ry0, ry1) from ``gof.ray_bounds``: a skipped entry
     has alpha 0 at every pixel of the tile anyway, so skipping changes no output (it still
     counts as tested pairs). Only whole entries are skipped: restricting the pixel loops
     defeats the vectorisation (measured 3x slower in the EWA kernels).

@@ -1,0 +1,51 @@
+"""Localization configuration: the refinement schedule and its named profiles.
+
+``cpu`` (the default): L-BFGS, 20 coarse + 30 fine iterations, a few seconds per query on a
+2-core CPU; about the same errors as the paper's Adam schedule in 2.6x fewer renders
+(benchmarks/results/refinement_feature.md, refinement_privacy.md). ``7scenes``,
+``cambridge``, ``indoor6``: the paper's Adam steps and learning rates per dataset (appendix
+B.3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gsffs.configs import Profiles
+
+MODES = ("feature", "privacy", "photometric")
+
+
+@dataclass
+class LocalizeConfig:
+    """Refinement schedule (paper, appendix B.3: lr coarse/fine and steps per dataset)."""
+
+    coarse_steps: int = 75
+    fine_steps: int = 150
+    coarse_lr: float = 0.2
+    fine_lr: float = 0.1
+    photometric_steps: int = 150
+    photometric_lr: float = 0.2
+    min_alpha: float = 0.5
+    patience: int = 40
+    top_k: int = 1  # retrieved starts; the lowest final loss wins
+    optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
+    # Privacy: the rendered labels are mixed with the uniform distribution by this much before
+    # the CE (objectives.label_objective; 0 = the paper's plain CE); docs/method.md §6.
+    label_smoothing: float = 0.5
+    retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
+
+
+LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")
+LOCALIZE_PROFILES.register("cpu", "L-BFGS, 20 coarse + 30 fine iterations (a 2-core CPU)")(
+    lambda: LocalizeConfig(
+        20, 30, 1.0, 1.0, photometric_steps=40, photometric_lr=1.0, optimizer="lbfgs"
+    )
+)
+LOCALIZE_PROFILES.register("7scenes", "the paper's Adam schedule for 7-Scenes")(LocalizeConfig)
+LOCALIZE_PROFILES.register("cambridge", "the paper's Adam schedule for Cambridge")(
+    lambda: LocalizeConfig(150, 300, 0.5, 0.2)
+)
+LOCALIZE_PROFILES.register("indoor6", "the paper's Adam schedule for Indoor6")(
+    lambda: LocalizeConfig(150, 300, 0.3, 0.2)
+)

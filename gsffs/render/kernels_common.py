@@ -1,0 +1,131 @@
+"""Numba scaffolding shared by the EWA and GoF tile kernels (``kernels_ewa``, ``kernels_gof``).
+
+Both modes run the same tile layout (docs/method.md §5): ``prange`` over tiles of
+``tile_size`` pixels, row-major; the tile's front-to-back list outer, its pixels inner (each
+kernel keeps its few lines of tile geometry inline, as written). This module holds what the
+two share:
+
+* :func:`fexp`: exp for the kernels, a float32 polynomial (numba has no SVML here, so
+  ``math.exp`` does not vectorise) and ``math.exp`` in float64 (used by gradcheck);
+* the per-entry gradients: a backward kernel writes, per intersection entry (each entry
+  belongs to exactly one tile, so parallel tiles never race), its Gaussian's gradient summed
+  over the tile's pixels into one row of an [M, n_cols] array, flagged as written; the rows
+  come from a reused per-thread workspace (:func:`entry_buffers`) and are summed per Gaussian
+  id in a fixed order (:func:`group_entries_by_id`, :func:`reduce_entries`,
+  :func:`sum_entries`), so results do not depend on the thread count;
+* :func:`as_numpy`: the host glue's tensor -> contiguous numpy array.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+from numba import njit, prange, types
+from numba.extending import overload
+from torch import Tensor
+
+
+def as_numpy(x: Tensor) -> np.ndarray:
+    """A contiguous numpy view (or copy) of a CPU tensor, outside autograd."""
+    return x.detach().contiguous().numpy()
+
+
+def fexp(x):  # pragma: no cover - replaced by the overload inside jitted code
+    return math.exp(x)
+
+
+@overload(fexp, inline="always", fastmath=True)
+def _fexp_overload(x):
+    if isinstance(x, types.Float) and x.bitwidth == 32:
+
+        def impl(x):
+            # Cephes expf: exp(x) = 2^k exp(r), |r| <= ln2 / 2, degree-6 polynomial
+            # (relative error ~1e-7). The input is clamped to [-30, 88]: exp(-30) ~ 1e-13
+            # keeps opacity * exp(-sigma) far from denormals (which cost ~100 cycles each)
+            # and still far below the 1/255 alpha cut for any opacity below 1e10.
+            x = min(max(x, np.float32(-30.0)), np.float32(88.0))
+            fk = np.floor(x * np.float32(1.44269504088896341) + np.float32(0.5))
+            r = x - fk * np.float32(0.693359375) - fk * np.float32(-2.12194440e-4)
+            z = r * r
+            y = np.float32(1.9875691500e-4)
+            y = y * r + np.float32(1.3981999507e-3)
+            y = y * r + np.float32(8.3334519073e-3)
+            y = y * r + np.float32(4.1665795894e-2)
+            y = y * r + np.float32(1.6666665459e-1)
+            y = y * r + np.float32(5.0000001201e-1)
+            y = y * z + r + np.float32(1.0)
+            bits = (np.int32(fk) + np.int32(127)) << np.int32(23)
+            return y * np.int32(bits).view(np.float32)
+
+        return impl
+
+    def impl64(x):
+        return math.exp(x)
+
+    return impl64
+
+
+@njit(cache=True)
+def group_entries_by_id(flatten_ids, n_gaussians):
+    """Counting sort of the entries by Gaussian id: (offsets [N + 1], entry order [M])."""
+    offsets = np.zeros(n_gaussians + 1, np.int64)
+    for j in range(flatten_ids.shape[0]):
+        offsets[flatten_ids[j] + 1] += 1
+    for g in range(n_gaussians):
+        offsets[g + 1] += offsets[g]
+    pos = offsets[:-1].copy()
+    order = np.empty(flatten_ids.shape[0], np.int64)
+    for j in range(flatten_ids.shape[0]):
+        g = flatten_ids[j]
+        order[pos[g]] = j
+        pos[g] += 1
+    return offsets, order
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def reduce_entries(entry_grads, written, offsets, order, out):
+    """out[g] += sum of entry_grads over the written entries of Gaussian g (fixed order)."""
+    n_cols = entry_grads.shape[1]
+    for g in prange(out.shape[0]):
+        for e in range(offsets[g], offsets[g + 1]):
+            j = order[e]
+            if written[j] == 0:
+                continue
+            for k in range(n_cols):
+                out[g, k] += entry_grads[j, k]
+
+
+# Per-thread scratch memory for the entry rows of the backward kernels (see entry_buffers).
+_WORKSPACE = threading.local()
+_WORKSPACE_GROWTH = 1.25
+
+
+def entry_buffers(n_entries: int, n_cols: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Per intersection entry, a gradient row for a backward kernel and its written flag.
+
+    The kernels fill (and flag) only the rows of entries that reach a pixel with a gradient,
+    and :func:`sum_entries` reads only flagged rows, so the big array is not zeroed. Nor is
+    it allocated per call: the rows are a view into a per-thread workspace that grows to the
+    largest size asked for (x1.25) and is kept. A fresh array of this size (tens to hundreds
+    of MiB) lies above the allocator's mmap threshold, so the OS would map and fault in its
+    pages anew on every backward. Stale rows from an earlier call are never read (the flags
+    are fresh zeros).
+    """
+    dtype = np.dtype(dtype)
+    nbytes = n_entries * n_cols * dtype.itemsize
+    buf = getattr(_WORKSPACE, "buffer", None)
+    if buf is None or buf.nbytes < nbytes:
+        buf = np.empty(int(nbytes * _WORKSPACE_GROWTH) + 64, np.uint8)
+        _WORKSPACE.buffer = buf
+    rows = buf[:nbytes].view(dtype).reshape(n_entries, n_cols)
+    return rows, np.zeros(n_entries, np.uint8)
+
+
+def sum_entries(
+    entry_grads: np.ndarray, written: np.ndarray, flatten_ids: np.ndarray, out: np.ndarray
+) -> None:
+    """out[g] += the written entry rows of Gaussian g, in a fixed order (deterministic)."""
+    offsets, order = group_entries_by_id(flatten_ids, out.shape[0])
+    reduce_entries(entry_grads, written, offsets, order, out)
