@@ -46,6 +46,15 @@ class TileBins(NamedTuple):
         """(tile, Gaussian) entries M."""
         return int(self.flatten_ids.numel())
 
+    def check(self) -> None:
+        """ValueError unless ``tile_offsets`` has one entry per tile, plus one."""
+        if self.tile_offsets.shape != (self.n_tiles + 1,):
+            raise ValueError(
+                f"tile_offsets must have {self.n_tiles + 1} entries for a {self.width}x"
+                f"{self.height} image in tiles of {self.tile_size}, got "
+                f"{tuple(self.tile_offsets.shape)}"
+            )
+
 
 @numba.njit(cache=True, nogil=True)
 def _tile_rects(means2d, radii, order, tile_size, tiles_x, tiles_y):  # pragma: no cover (jit)

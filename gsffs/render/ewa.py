@@ -75,7 +75,6 @@ def _forward_numpy(
 
 def _prepare(means2d, conics, opacities, colors, background, bins: TileBins):
     """Validate shapes and convert to the contiguous numpy arrays the kernels take."""
-    tile_offsets, flatten_ids, width, height, tile_size = bins
     dtype = colors.dtype
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"colors must be float32 or float64, got {dtype}")
@@ -88,17 +87,11 @@ def _prepare(means2d, conics, opacities, colors, background, bins: TileBins):
         )
     if colors.shape[0] != n:
         raise ValueError(f"colors has {colors.shape[0]} rows for {n} Gaussians")
-    tiles_x = (width + tile_size - 1) // tile_size
-    tiles_y = (height + tile_size - 1) // tile_size
-    if tile_offsets.shape != (tiles_x * tiles_y + 1,):
-        raise ValueError(
-            f"tile_offsets must have {tiles_x * tiles_y + 1} entries for a {width}x{height} "
-            f"image in tiles of {tile_size}, got {tuple(tile_offsets.shape)}"
-        )
+    bins.check()
     arrays = [as_numpy(x) for x in (means2d, conics, opacities, colors)]
     bg = np.zeros(n_ch, arrays[0].dtype) if background is None else as_numpy(background)
-    offs = np.ascontiguousarray(as_numpy(tile_offsets), dtype=np.int64)
-    ids = np.ascontiguousarray(as_numpy(flatten_ids), dtype=np.int32)
+    offs = np.ascontiguousarray(as_numpy(bins.tile_offsets), dtype=np.int64)
+    ids = np.ascontiguousarray(as_numpy(bins.flatten_ids), dtype=np.int32)
     return (*arrays, bg, offs, ids)
 
 

@@ -264,7 +264,6 @@ def rasterize_gof(
     """
     width, height, tile_size = int(bins.width), int(bins.height), int(bins.tile_size)
     bins = bins._replace(width=width, height=height, tile_size=tile_size)
-    tile_offsets = bins.tile_offsets
     dtype = colors.dtype
     if dtype not in (torch.float32, torch.float64):
         raise TypeError(f"colors must be float32 or float64, got {dtype}")
@@ -274,13 +273,7 @@ def rasterize_gof(
             f"expected params [N, {N_PARAMS}], opacities [N], colors [N, C], got "
             f"{tuple(params.shape)}, {tuple(opacities.shape)}, {tuple(colors.shape)}"
         )
-    tiles_x = (width + tile_size - 1) // tile_size
-    tiles_y = (height + tile_size - 1) // tile_size
-    if tile_offsets.shape != (tiles_x * tiles_y + 1,):
-        raise ValueError(
-            f"tile_offsets must have {tiles_x * tiles_y + 1} entries, got "
-            f"{tuple(tile_offsets.shape)}"
-        )
+    bins.check()
     params, opacities = params.to(dtype), opacities.to(dtype)
     if background is not None:
         background = background.to(dtype)

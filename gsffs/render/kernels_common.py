@@ -1,10 +1,13 @@
 """Numba scaffolding shared by the EWA and GoF tile kernels (``kernels_ewa``, ``kernels_gof``).
 
 Both modes run the same tile layout (docs/method.md §5): ``prange`` over tiles of
-``tile_size`` pixels, row-major; the tile's front-to-back list outer, its pixels inner (each
-kernel keeps its few lines of tile geometry inline, as written). This module holds what the
-two share:
+``tile_size`` pixels, row-major; the tile's front-to-back list outer, its pixels inner. This
+module holds what the two share:
 
+* :func:`tile_box`: the pixel rectangle of a tile;
+* :func:`composite`: one front-to-back compositing step of a pixel (transmittance update and
+  the termination test, which forward and backward must agree on bit for bit), and
+  :func:`add_weighted_channels`, the channel accumulation of one entry;
 * :func:`fexp`: exp for the kernels, a float32 polynomial (numba has no SVML here, so
   ``math.exp`` does not vectorise) and ``math.exp`` in float64 (used by gradcheck);
 * the per-entry gradients: a backward kernel writes, per intersection entry (each entry
@@ -30,6 +33,39 @@ from torch import Tensor
 def as_numpy(x: Tensor) -> np.ndarray:
     """A contiguous numpy view (or copy) of a CPU tensor, outside autograd."""
     return x.detach().contiguous().numpy()
+
+
+@njit(inline="always")
+def tile_box(t, tiles_x, tile_size, width, height):
+    """Tile ``t`` (row-major) -> its first pixel (x0, y0) and its size (tw, th), clipped to
+    the image."""
+    ty = t // tiles_x
+    tx = t - ty * tiles_x
+    x0 = tx * tile_size
+    y0 = ty * tile_size
+    return x0, y0, min(x0 + tile_size, width) - x0, min(y0 + tile_size, height) - y0
+
+
+@njit(inline="always")
+def composite(t_before, alpha, active, t_min, zero, one):
+    """A pixel still ``active`` (> 0) meets an entry of opacity ``alpha``: returns the
+    transmittance behind it, whether the entry is blended, and whether the pixel terminates
+    here instead (the entry whose blending would take T to ``t_min`` or below is not blended;
+    the CUDA reference's rule)."""
+    t_after = t_before * (one - alpha)
+    ok = (active > zero) & (alpha > zero)
+    return t_after, ok & (t_after > t_min), ok & (t_after <= t_min)
+
+
+@njit(inline="always")
+def add_weighted_channels(acc, weight, col, n_pix, n_ch, zero):
+    """acc[p] += weight[p] * col for the pixels the entry reached: sparse over pixels (a
+    Gaussian covers a fraction of its tiles), dense and contiguous over channels."""
+    for p in range(n_pix):
+        w = weight[p]
+        if w != zero:
+            for k in range(n_ch):
+                acc[p, k] += w * col[k]
 
 
 def fexp(x):  # pragma: no cover - replaced by the overload inside jitted code

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from gsffs.render.kernels_common import fexp
+from gsffs.render.kernels_common import add_weighted_channels, composite, fexp, tile_box
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 C_HALF, C_ALPHA_MAX, C_ALPHA_MIN, C_T_MIN, C_ONE, C_ZERO = range(6)
@@ -116,12 +116,7 @@ def forward_kernel(
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     for t in prange(tiles_x * tiles_y):
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        tw = min(x0 + tile_size, width) - x0
-        th = min(y0 + tile_size, height) - y0
+        x0, y0, tw, th = tile_box(t, tiles_x, tile_size, width, height)
         n_pix = tw * th
         start = tile_offsets[t]
         end = tile_offsets[t + 1]
@@ -165,24 +160,14 @@ def forward_kernel(
                     px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
                 )
                 t_before = trans[p]
-                t_after = t_before * (one - alpha)
-                ok = (active[p] > zero) & (alpha > zero)
-                term = ok & (t_after <= t_min)
-                blend = ok & (t_after > t_min)
+                t_after, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
                 weight[p] = t_before * alpha if blend else zero
                 trans[p] = t_after if blend else t_before
                 median[p] = gid if blend & (t_before > half) else median[p]
                 last[p] = jj if blend else last[p]
                 active[p] = zero if term else active[p]
                 n_term += one if term else zero
-            # Sparse over pixels (a Gaussian covers a fraction of its tiles), dense and
-            # contiguous over channels.
-            col = colors[gid]
-            for p in range(n_pix):
-                w = weight[p]
-                if w != zero:
-                    for k in range(n_ch):
-                        acc[p, k] += w * col[k]
+            add_weighted_channels(acc, weight, colors[gid], n_pix, n_ch, zero)
             pairs += n_active
             n_active -= int(n_term)
             if n_active == 0:
@@ -239,12 +224,7 @@ def backward_kernel(
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     for t in prange(tiles_x * tiles_y):
-        ty = t // tiles_x
-        tx = t - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        tw = min(x0 + tile_size, width) - x0
-        th = min(y0 + tile_size, height) - y0
+        x0, y0, tw, th = tile_box(t, tiles_x, tile_size, width, height)
         n_pix = tw * th
         start = tile_offsets[t]
 

@@ -41,7 +41,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from gsffs.render.kernels_common import fexp
+from gsffs.render.kernels_common import add_weighted_channels, composite, fexp, tile_box
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 (
@@ -202,12 +202,7 @@ def forward_kernel(
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     for tile in prange(tiles_x * tiles_y):
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        tw = min(x0 + tile_size, width) - x0
-        th = min(y0 + tile_size, height) - y0
+        x0, y0, tw, th = tile_box(tile, tiles_x, tile_size, width, height)
         n_pix = tw * th
         start = tile_offsets[tile]
         end = tile_offsets[tile + 1]
@@ -261,10 +256,7 @@ def forward_kernel(
                     rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
                 )
                 t_before = trans[p]
-                t_after = t_before * (one - alpha)
-                ok = (active[p] > zero) & (alpha > zero)
-                term = ok & (t_after <= t_min)
-                blend = ok & (t_after > t_min)
+                t_after, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
                 w = t_before * alpha if blend else zero
                 weight[p] = w
                 trans[p] = t_after if blend else t_before
@@ -293,14 +285,7 @@ def forward_kernel(
                 dist[p] += err * w
                 dist1[p] = d1p + m * w
                 dist2[p] = d2p + m * m * w
-            # Sparse over pixels (a Gaussian covers a fraction of its tiles), dense and
-            # contiguous over channels.
-            col = colors[gid]
-            for p in range(n_pix):
-                w = weight[p]
-                if w != zero:
-                    for k in range(n_ch):
-                        acc[p, k] += w * col[k]
+            add_weighted_channels(acc, weight, colors[gid], n_pix, n_ch, zero)
             pairs += n_active
             n_active -= int(n_term)
             if n_active == 0:
@@ -379,12 +364,7 @@ def backward_kernel(
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     for tile in prange(tiles_x * tiles_y):
-        ty = tile // tiles_x
-        tx = tile - ty * tiles_x
-        x0 = tx * tile_size
-        y0 = ty * tile_size
-        tw = min(x0 + tile_size, width) - x0
-        th = min(y0 + tile_size, height) - y0
+        x0, y0, tw, th = tile_box(tile, tiles_x, tile_size, width, height)
         n_pix = tw * th
         start = tile_offsets[tile]
 
