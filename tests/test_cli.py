@@ -90,3 +90,33 @@ def test_registry_plugs_in_commands(capsys) -> None:
         del cli.COMMANDS["echo-test"]
     with pytest.raises(SystemExit):
         cli.main(["no-such-command"])
+
+
+def _choices(parser, command: str, option: str) -> list[str]:
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    return list(next(a for a in sub._actions if option in a.option_strings).choices)
+
+
+def test_profile_and_format_choices_come_from_the_registries() -> None:
+    from gsffs.audit.config import AUDIT_PROFILES
+    from gsffs.data import FORMATS
+    from gsffs.localize.config import LOCALIZE_PROFILES
+    from gsffs.train.config import TRAIN_PROFILES
+
+    parser = cli.build_parser()
+    assert _choices(parser, "train", "--profile") == list(TRAIN_PROFILES)
+    assert _choices(parser, "localize", "--profile") == list(LOCALIZE_PROFILES)
+    assert _choices(parser, "privacy-audit", "--profile") == list(AUDIT_PROFILES)
+    for command in ("scene-info", "train", "render", "localize"):
+        assert _choices(parser, command, "--format") == ["auto", *FORMATS]
+
+
+def test_a_profile_is_a_fresh_config_and_unknown_names_are_refused() -> None:
+    from gsffs.errors import InputError
+    from gsffs.train.config import TRAIN_PROFILES
+
+    first = TRAIN_PROFILES["cpu"]
+    first.geometry.iterations = 1
+    assert TRAIN_PROFILES["cpu"].geometry.iterations != 1  # a caller's change stays its own
+    with pytest.raises(InputError, match=r"unknown training profile 'gpu'.*'cpu'.*'paper'"):
+        TRAIN_PROFILES["gpu"]

@@ -10,9 +10,11 @@ import pytest
 import torch
 from synthetic import make_scene
 
+from gsffs.audit.storage import audit_private_file
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
-from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private, load_model
+from gsffs.render import rasterize
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
@@ -97,6 +99,30 @@ def test_joint_phase_trains_checkpoints_resumes_and_exports(scene_and_geometry, 
     assert report["private_scene_bytes"] < report["full_scene_bytes"]
     private = PrivateScene.load(tmp_path / "private.safetensors")
     assert set(private.labels) == {"coarse", "fine"}
+    # One loader for both kinds; both answer the same accessors.
+    assert isinstance(load_model(tmp_path / "a"), SceneModel)
+    assert isinstance(load_model(tmp_path / "private.safetensors"), PrivateScene)
+    assert private.levels == model.levels == ["coarse", "fine"]
+    for lv in model.levels:
+        labels = model.features.prototypes[lv].hard_labels(model.level_channels(lv))
+        assert torch.equal(private.labels[lv], labels.long())
+        assert torch.equal(private.level_channels(lv).argmax(1), labels.long())
+    # The splats fold the 3D filter in: rendering them equals rendering with the filter.
+    w2c, cam = torch.as_tensor(scene.w2c[0], dtype=torch.float32), scene.cameras[0]
+    g, colors = model.gaussians, model.colors(torch.zeros(3))
+    with torch.no_grad():
+        raw = (g.means, g.unit_quats, g.scales, g.opacities)
+        direct = rasterize(*raw, colors, w2c, cam, filter_3d=model.filter_3d)
+        folded = rasterize(*model.splats(), colors, w2c, cam)
+    assert torch.equal(direct.render, folded.render)
+    for a, b in zip(private.splats(), model.splats(), strict=True):
+        assert torch.equal(a, b)
+    # A private scene carries the working resolution of its model, so that localizing on it
+    # runs where the model was trained (it used to fall back to native size).
+    model.meta["config"]["image_downscale"] = 2.0
+    export_private(model, tmp_path / "half.safetensors")
+    assert PrivateScene.load(tmp_path / "half.safetensors").downscale == 2.0 == model.downscale
+    assert audit_private_file(tmp_path / "half.safetensors")["ok"]
 
 
 @pytest.mark.parametrize(
