@@ -33,3 +33,17 @@ if "NUMBA_THREADING_LAYER" not in _os.environ:
             _numba_config.THREADING_LAYER = "workqueue"
     else:
         _os.environ["NUMBA_THREADING_LAYER"] = "workqueue"
+
+# torch's OpenMP threads (GNU libgomp in the pip wheels) spin about 300k iterations at every
+# barrier before they sleep. When another process takes a core, every small torch op then
+# waits, spinning, for its descheduled thread: beside one busy process the quick demo's joint
+# step ran 3-8x slower. A spin of 3000 bounds that to about 1.7x for a few per cent alone
+# (docs/method.md §5, benchmarks/results/contention_spincount.md). libgomp reads the variable when
+# torch loads it, so this works only if gsffs is imported before torch; a user's own
+# GOMP_SPINCOUNT or OMP_WAIT_POLICY wins.
+if (
+    "GOMP_SPINCOUNT" not in _os.environ
+    and "OMP_WAIT_POLICY" not in _os.environ
+    and "torch" not in _sys.modules
+):
+    _os.environ["GOMP_SPINCOUNT"] = "3000"

@@ -36,3 +36,25 @@ def test_numba_kernels_use_the_sleeping_workqueue_layer():
     imported before gsffs or not."""
     assert _layer("import gsffs") == "workqueue"
     assert _layer("pass") == "workqueue"  # numba imported first (line one), gsffs afterwards
+
+
+def _spincount(code: str, **extra: str) -> str:
+    env = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
+    out = subprocess.run(
+        [sys.executable, "-c", f"import os\n{code}\nprint(os.environ.get('GOMP_SPINCOUNT'))"],
+        capture_output=True,
+        text=True,
+        env={**env, **extra},
+        check=True,
+    )
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_torch_threads_spin_briefly_unless_the_user_chose():
+    """torch's OpenMP threads spin long at every barrier, which stalls the job beside another
+    busy process (benchmarks/results/contention.md); gsffs shortens the spin when it is
+    imported before torch, and leaves a user's own setting alone."""
+    assert _spincount("import gsffs, torch") == "3000"
+    assert _spincount("import gsffs", GOMP_SPINCOUNT="50") == "50"
+    assert _spincount("import gsffs", OMP_WAIT_POLICY="ACTIVE") == "None"
+    assert _spincount("import torch, gsffs") == "None"  # too late: libgomp has read it
