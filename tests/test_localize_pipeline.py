@@ -14,7 +14,7 @@ from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.errors import InputError
 from gsffs.localize.config import LOCALIZE_PROFILES
-from gsffs.localize.pipeline import Localizer
+from gsffs.localize.pipeline import Localizer, localize_queries
 from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
@@ -99,3 +99,18 @@ def test_bad_modes_and_settings_are_refused(trained):
         Localizer(private, scene, "feature", cfg)
     with pytest.raises(InputError, match="optimizer must be one of"):
         Localizer(model, scene, "feature", dataclasses.replace(cfg, optimizer="sgd"))
+
+
+def test_progress_line_reports_each_levels_own_loss(trained, capsys):
+    """A coarse and a fine loss are different objectives: the progress line gives first ->
+    best per level instead of comparing the coarse start with the fine end."""
+    scene, _, private = trained
+    i = scene.split("query")[0]
+    init = perturb_pose(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 3)
+    loc = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
+    _, records = localize_queries(loc, [i], {i: [init]}, progress=True)
+    err = capsys.readouterr().err.splitlines()
+    line = [ln for ln in err if ln.startswith("[localize] 1/1") and "elapsed" in ln]
+    for level in records[0]["levels"]:
+        assert f"{level['level']} {level['first_loss']:.4g} -> {level['best_loss']:.4g}" in line[-1]
+    assert [lv["level"] for lv in records[0]["levels"]] == ["coarse", "fine"]

@@ -240,10 +240,16 @@ def localize_queries(
 
     def report(k: int, info: dict) -> None:
         if progress:
+            # Per level: each level has its own objective, so a coarse loss and a fine one
+            # are not comparable.
+            losses = ", ".join(
+                f"{lv['level']} {lv['first_loss']:.4g} -> {lv['best_loss']:.4g}"
+                for lv in info["levels"]
+            )
             print(
                 f"[localize] {k}/{len(queries)} {info['name']}: {info['status']}, "
-                f"{info['seconds']:.1f} s, loss {info['initial_loss']:.4g} -> "
-                f"{info['final_loss']:.4g} (elapsed {time.perf_counter() - t0:.0f} s)",
+                f"{info['seconds']:.1f} s, loss {losses} "
+                f"(elapsed {time.perf_counter() - t0:.0f} s)",
                 file=sys.stderr,
                 flush=True,
             )
