@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 from gsffs.threads import set_threads
 
 FOX = Path(__file__).resolve().parents[2] / "shared" / "data" / "fox"
+
+
+def median_ms(fn, min_reps: int, min_time: float = 0.0, max_reps: int = 20) -> float:
+    """Median wall time of ``fn()`` in ms over at least ``min_reps`` runs, more (up to
+    ``max_reps``) until ``min_time`` seconds are spent; the upper median for an even count."""
+    times = []
+    while len(times) < min_reps or (sum(times) < min_time and len(times) < max_reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return 1e3 * times[len(times) // 2]
 
 
 def peak_rss_mib() -> float:

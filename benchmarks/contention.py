@@ -26,22 +26,13 @@ import time
 from pathlib import Path
 from statistics import median
 
-from common import write_report
+from common import median_ms, write_report
 from render import QUICK, calibrate_scale, make_scene, matmul_gflops
 
 from gsffs.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 BUSY = "while True: pass"  # one single-threaded process that never sleeps
-
-
-def _median_ms(fn, reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * median(times)
 
 
 def render_step():
@@ -88,11 +79,11 @@ def measure(step, reps: int) -> dict:
     """Alternating alone / busy blocks; medians of each and their ratio."""
     alone, busy = [], []
     for _ in range(2):
-        alone.append(_median_ms(step, reps))
+        alone.append(median_ms(step, reps))
         proc = subprocess.Popen([sys.executable, "-c", BUSY])
         try:
             time.sleep(0.5)  # let the scheduler see it
-            busy.append(_median_ms(step, reps))
+            busy.append(median_ms(step, reps))
         finally:
             proc.kill()
             proc.wait()
@@ -105,7 +96,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--chunksize", type=int, nargs="+", default=[0])
     ap.add_argument("--render-reps", type=int, default=9)
-    ap.add_argument("--joint-reps", type=int, default=6)
+    ap.add_argument("--joint-reps", type=int, default=7)
     ap.add_argument(
         "--figures", nargs="+", choices=("render", "joint"), default=["render", "joint"]
     )

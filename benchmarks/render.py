@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+from common import median_ms
+
 from gsffs.threads import set_threads
 
 GRID_N = (10_000, 30_000, 100_000)
@@ -105,17 +107,6 @@ def calibrate_scale() -> float:
     return s1
 
 
-def _timed(fn, min_reps: int, min_time: float, max_reps: int = 20) -> float:
-    """Median wall time in ms over at least min_reps runs / min_time seconds."""
-    times = []
-    while len(times) < min_reps or (sum(times) < min_time and len(times) < max_reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
-
-
 def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     """One grid point with one backend, in this (fresh) process."""
     import numba
@@ -167,8 +158,8 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     if backend == "numba":
         out = forward()  # warm-up (numba compile / load from cache)
         forward_backward()
-        rec["fwd_ms"] = _timed(forward, 3, 2.0)
-        rec["fwd_bwd_ms"] = _timed(forward_backward, 3, 2.0)
+        rec["fwd_ms"] = median_ms(forward, 3, 2.0)
+        rec["fwd_bwd_ms"] = median_ms(forward_backward, 3, 2.0)
     else:  # one run each: the reference is slow
         t0 = time.perf_counter()
         out = forward()

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import write_report  # noqa: E402
+from common import median_ms, write_report  # noqa: E402
 from render import calibrate_scale, make_scene, matmul_gflops  # noqa: E402
 
 from gsffs.render import bin_gaussians, project_gaussians  # noqa: E402
@@ -31,17 +30,6 @@ from gsffs.render.ewa import rasterize_to_pixels  # noqa: E402
 from gsffs.render.gof import gof_ray_params, rasterize_gof  # noqa: E402
 from gsffs.render.reference import GOF_NEAR  # noqa: E402
 from gsffs.threads import set_threads
-
-
-def _timed(fn, reps: int) -> float:
-    """Median wall time in ms over ``reps`` runs."""
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return 1e3 * times[len(times) // 2]
 
 
 def main() -> None:
@@ -109,7 +97,7 @@ def main() -> None:
     for _ in range(args.reps):
         for name, fn in fns.items():
             for bwd in (False, True):
-                best[name, bwd] = min(best[name, bwd], _timed(lambda f=fn, b=bwd: f(b, {}), 1))
+                best[name, bwd] = min(best[name, bwd], median_ms(lambda f=fn, b=bwd: f(b, {}), 1))
     results = {}
     for name in fns:
         fwd, fwd_bwd, n_pairs = best[name, False], best[name, True], pairs[name]

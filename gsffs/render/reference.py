@@ -68,6 +68,29 @@ GOF_FAR = 100.0  # GoF's FAR_PLANE: NDC mapping of the distortion
 NORMAL_EPS = 1e-7  # GoF: |M r| = sqrt(|M r|^2 + 1e-7)
 
 
+def _composite(alpha: Tensor, used: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Front-to-back blending of the opacities ``alpha`` [P, m] of each pixel's entries (in
+    depth order) where ``used``: termination drops the entry that would take the
+    transmittance to ``T_MIN`` or below, and every entry behind it (the kernels' rule).
+
+    Returns the blending weights [P, m], the transmittance before each entry [P, m], the final
+    transmittance [P], which entries were blended [P, m] and the position of the median
+    contributor [P] (the last blended entry whose transmittance before it was > 0.5; -1 if
+    none).
+    """
+    alpha = torch.where(used, alpha, torch.zeros_like(alpha))
+    t_after = torch.cumprod(1 - alpha, dim=1)
+    keep = (t_after > T_MIN).detach()
+    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+    t_after = torch.cumprod(1 - alpha, dim=1)
+    t_before = torch.cat([torch.ones_like(t_after[:, :1]), t_after[:, :-1]], 1)
+    blended = (used & keep).detach()
+    cand = blended & (t_before.detach() > 0.5)
+    pos = torch.arange(alpha.shape[1]).expand_as(cand)
+    last = torch.where(cand, pos, torch.full_like(pos, -1)).max(dim=1).values
+    return alpha * t_before, t_before, t_after[:, -1], blended, last
+
+
 def rasterize_to_pixels_reference(
     means2d: torch.Tensor,
     conics: torch.Tensor,
@@ -112,21 +135,8 @@ def rasterize_to_pixels_reference(
             sigma = 0.5 * (a * d[..., 0] ** 2 + c * d[..., 1] ** 2) + b * d[..., 0] * d[..., 1]
             alpha = torch.clamp(opacities[ids] * torch.exp(-sigma), max=ALPHA_MAX)
             used = (sigma >= 0) & (alpha >= ALPHA_MIN)
-            alpha = torch.where(used, alpha, torch.zeros_like(alpha))
-            # Transmittance after each Gaussian; termination drops that Gaussian and the rest.
-            t_after = torch.cumprod(1 - alpha, dim=1)
-            keep = (t_after > T_MIN).detach()
-            alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-            t_after = torch.cumprod(1 - alpha, dim=1)
-            t_before = torch.cat([torch.ones_like(t_after[:, :1]), t_after[:, :-1]], 1)
-            weights = alpha * t_before  # [P, m]
+            weights, _, t_final, _, last = _composite(alpha, used)
             render = weights @ colors[ids]  # [P, C]
-            t_final = t_after[:, -1]
-            # Median contributor: last blended Gaussian with T_before > 0.5.
-            blended = (used & keep).detach()
-            cand = blended & (t_before.detach() > 0.5)
-            pos = torch.arange(ids.numel()).expand_as(cand)
-            last = torch.where(cand, pos, torch.full_like(pos, -1)).max(dim=1).values
             median = torch.where(last >= 0, ids[last.clamp(min=0)], torch.full_like(last, -1))
             render_tiles.append(render.reshape(*shape, n_channels))
             alpha_tiles.append((1 - t_final).reshape(shape))
@@ -207,15 +217,7 @@ def rasterize_gof_reference(
             power = -0.5 * (e * e).sum(0) / a
             alpha = torch.clamp(opacities[ids] * torch.exp(power), max=ALPHA_MAX)
             used = (depth > near) & (alpha >= ALPHA_MIN)
-            alpha = torch.where(used, alpha, torch.zeros_like(alpha))
-            t_after = torch.cumprod(1 - alpha, dim=1)
-            keep = (t_after > T_MIN).detach()
-            alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-            t_after = torch.cumprod(1 - alpha, dim=1)
-            t_before = torch.cat([torch.ones_like(t_after[:, :1]), t_after[:, :-1]], 1)
-            wts = alpha * t_before  # [P, m]
-            blended = (used & keep).detach()
-            t_final = t_after[:, -1]
+            wts, t_before, t_final, blended, last = _composite(alpha, used)
             render = wts @ colors[ids]
             if background is not None:
                 render = render + t_final[:, None] * background
@@ -224,10 +226,6 @@ def rasterize_gof_reference(
             nm = -nm / torch.sqrt((nm * nm).sum(0) + NORMAL_EPS)
             normal = (wts[None] * nm).sum(-1)  # [3, P]
             dsum = (wts * depth).sum(-1)
-            # Median contributor: last blended Gaussian with T_before > 0.5.
-            cand = blended & (t_before.detach() > 0.5)
-            pos = torch.arange(ids.numel()).expand_as(cand)
-            last = torch.where(cand, pos, torch.full_like(pos, -1)).max(dim=1).values
             found = last >= 0
             med_depth = depth.gather(1, last.clamp(min=0)[:, None])[:, 0]
             med_depth = torch.where(found, med_depth, torch.zeros_like(med_depth))
