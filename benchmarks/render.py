@@ -11,7 +11,7 @@ Every point runs in a fresh subprocess (one per backend) whose peak RSS (VmHWM i
 Note: ``rasterize`` appends the camera depth as one extra channel, so a point with C channels
 blends C + 1.
 
-    python benchmarks/render.py --quick                  # one point, < 1 min
+    python benchmarks/render.py --quick [--mode gof]     # one point, < 1 min
     python benchmarks/render.py --json benchmarks/results/render.json   # the full grid
 """
 
@@ -107,7 +107,7 @@ def calibrate_scale() -> float:
     return s1
 
 
-def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
+def run_point(n, width, height, n_ch, backend, threads, gauss_scale, mode="ewa") -> dict:
     """One grid point with one backend, in this (fresh) process."""
     import numba
     import torch
@@ -125,13 +125,15 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
 
     def forward():
         with torch.no_grad():
-            return rasterize(*scene, viewmat, cam, backend=backend, n_threads=threads or None)
+            return rasterize(
+                *scene, viewmat, cam, backend=backend, n_threads=threads or None, mode=mode
+            )
 
     def forward_backward():
         leaves = [x.clone().requires_grad_(True) for x in scene]
         xi = torch.zeros(6, requires_grad=True)
         pose = left_update(xi, viewmat)
-        out = rasterize(*leaves, pose, cam, backend=backend, n_threads=threads or None)
+        out = rasterize(*leaves, pose, cam, backend=backend, n_threads=threads or None, mode=mode)
         loss = (out.render * w).sum() + out.alpha.sum() + 0.1 * out.depth.sum()
         loss.backward()
         return out, xi.grad
@@ -144,7 +146,7 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     dense = 256 * n_isect
     rec = {
         "n_gaussians": n, "width": width, "height": height, "channels": n_ch,
-        "backend": backend, "threads": threads or numba.get_num_threads(),
+        "backend": backend, "mode": mode, "threads": threads or numba.get_num_threads(),
         "n_intersections": n_isect, "intersections_per_tile": n_isect / n_tiles,
         "n_visible": int((proj.radii > 0).sum()), "matmul_gflops": gflops,
     }  # fmt: skip
@@ -169,6 +171,8 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
         rec["fwd_bwd_ms"] = 1e3 * (time.perf_counter() - t0)
     rec["peak_rss_mb"] = _vm_kb("VmHWM") / 1024
     rec["rss_base_mb"] = rss_base / 1024
+    # The calibration counts 16-px tiles; the renderer's own (8-px) tiles give this count.
+    rec["n_intersections_render"] = out.n_intersections
     if backend == "numba":
         rec["n_pairs"] = out.n_pairs
         rec["pairs_per_s_fwd"] = out.n_pairs / (rec["fwd_ms"] / 1e3)
@@ -177,7 +181,7 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
         # Compare against the numba kernel here (after the reference's peak was read).
         leaves = [x.clone().requires_grad_(True) for x in scene]
         xi = torch.zeros(6, requires_grad=True)
-        fast = rasterize(*leaves, left_update(xi, viewmat), cam, backend="numba")
+        fast = rasterize(*leaves, left_update(xi, viewmat), cam, backend="numba", mode=mode)
         loss = (fast.render * w).sum() + fast.alpha.sum() + 0.1 * fast.depth.sum()
         loss.backward()
         fast_grad = xi.grad
@@ -195,10 +199,11 @@ def run_point(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
     return rec
 
 
-def _spawn(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
+def _spawn(n, width, height, n_ch, backend, threads, gauss_scale, mode) -> dict:
     cmd = [
         sys.executable, __file__, "--point", str(n), str(width), str(height), str(n_ch),
         "--backend", backend, "--threads", str(threads), "--scale", repr(gauss_scale),
+        "--mode", mode,
     ]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -207,8 +212,9 @@ def _spawn(n, width, height, n_ch, backend, threads, gauss_scale) -> dict:
 
 
 def _combine(fast: dict, ref: dict) -> dict:
-    point = {k: fast.get(k) for k in ("n_gaussians", "width", "height", "channels",
-                                      "n_intersections", "intersections_per_tile", "n_visible",
+    point = {k: fast.get(k) for k in ("n_gaussians", "width", "height", "channels", "mode",
+                                      "n_intersections", "intersections_per_tile",
+                                      "n_intersections_render", "n_visible",
                                       "threads")}  # fmt: skip
     for key in ("fwd_ms", "fwd_bwd_ms", "n_pairs", "pairs_per_s_fwd", "pairs_per_s_fwd_bwd",
                 "peak_rss_mb", "rss_base_mb"):  # fmt: skip
@@ -240,7 +246,7 @@ def _fmt(v, spec):
 
 def markdown(result: dict) -> str:
     lines = [
-        f"# Render benchmark ({'quick' if result['quick'] else 'grid'})",
+        f"# Render benchmark ({'quick' if result['quick'] else 'grid'}, {result['mode']} mode)",
         "",
         f"{result['machine']['cpu']}, {result['threads']} thread(s), torch "
         f"{result['machine']['torch']}, numba {result['machine']['numba']}; float32 matmul "
@@ -248,7 +254,7 @@ def markdown(result: dict) -> str:
         "C channels + 1 depth channel blended; pairs = (pixel, Gaussian) pairs evaluated by "
         "the forward kernel; peak = process VmHWM. Command: `" + result["command"] + "`",
         "",
-        "| N | image | C | isect/tile | Mpairs | fwd ms | fwd+bwd ms | Mpairs/s fwd+bwd | "
+        "| N | image | C | isect/16px tile | Mpairs | fwd ms | fwd+bwd ms | Mpairs/s fwd+bwd | "
         "peak MB | ref fwd+bwd ms | speedup fwd+bwd | max err | pose grad rel err | "
         "matmul GFLOP/s |",
         "|" + "---|" * 14,
@@ -293,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--md", type=Path, help="markdown table (default: next to --json)")
     ap.add_argument("--threads", type=int, default=0, help="torch and numba threads (0: default)")
     ap.add_argument("--no-reference", action="store_true", help="skip the torch reference")
+    ap.add_argument("--mode", choices=("ewa", "gof"), default="ewa", help="pixel stage")
     ap.add_argument("--point", nargs=4, type=int, help=argparse.SUPPRESS)
     ap.add_argument("--backend", default="numba", help=argparse.SUPPRESS)
     ap.add_argument("--scale", type=float, help=argparse.SUPPRESS)
@@ -300,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
     if args.point:  # child process: one point, one backend, JSON on stdout
-        print(json.dumps(run_point(*args.point, args.backend, args.threads, args.scale)))
+        point = run_point(*args.point, args.backend, args.threads, args.scale, args.mode)
+        print(json.dumps(point))
         return 0
 
     import numba
@@ -320,9 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     points = []
     for i, (n, w, h, c) in enumerate(grid):
         t0 = time.perf_counter()
-        fast = _spawn(n, w, h, c, "numba", args.threads, scale)
+        fast = _spawn(n, w, h, c, "numba", args.threads, scale, args.mode)
         ref = {"skipped": "--no-reference"} if args.no_reference else _spawn(
-            n, w, h, c, "reference", args.threads, scale
+            n, w, h, c, "reference", args.threads, scale, args.mode
         )  # fmt: skip
         point = _combine(fast, ref)
         points.append(point)
@@ -352,6 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             "numba": numba.__version__,
         },  # fmt: skip
         "threads": args.threads or torch.get_num_threads(),
+        "mode": args.mode,
         "matmul_gflops": gflops,
         "matmul_gflops_end": matmul_gflops(),
         "gaussian_scale": scale,

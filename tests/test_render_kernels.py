@@ -316,6 +316,38 @@ def test_n_threads_restored():
     assert numba.get_num_threads() == before
 
 
+def test_blas_single_threaded_inside_the_kernels_and_restored():
+    """The kernels' per-tile matrix products run on numba's threads; BLAS threads on top would
+    oversubscribe the cores. Inside ``kernel_threads`` every BLAS library runs one thread, and
+    the user's setting is back afterwards."""
+    from threadpoolctl import threadpool_info
+
+    from gsffs.threads import kernel_threads
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    with kernel_threads(None):  # loads scipy's BLAS, the one numba's np.dot calls
+        pass
+    before = blas_threads()
+    assert before, "no BLAS library found"
+    with kernel_threads(2):
+        assert blas_threads() == [1] * len(before)
+    assert blas_threads() == before
+
+
+def test_in_place_edit_of_the_render_is_caught():
+    """The backward reads the forward's render: editing it in place must raise, not silently
+    corrupt the gradients."""
+    scene = make_scene(60, 24, 20, 3, seed=2)
+    leaves = [scene[k].clone().requires_grad_(True) for k in ("means2d", "conics", "opacities")]
+    colors = scene["colors"].clone().requires_grad_(True)
+    render, alpha, _ = rasterize_to_pixels(*leaves, colors, _bins(scene))
+    render.mul_(2.0)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        (render.sum() + alpha.sum()).backward()
+
+
 def test_pair_count():
     scene = make_scene(200, 37, 29, 3, seed=6)
     stats = {}

@@ -27,7 +27,7 @@ from gsffs.render import kernels_ewa as K
 from gsffs.render.binning import TileBins
 from gsffs.render.kernels_common import as_numpy, entry_buffers, sum_entries
 from gsffs.render.reference import ALPHA_MAX, ALPHA_MIN, T_MIN
-from gsffs.threads import numba_threads
+from gsffs.threads import kernel_threads
 
 __all__ = ["rasterize_to_pixels", "count_pairs"]
 
@@ -109,7 +109,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         stats,
     ):
         arrays = _prepare(means2d, conics, opacities, colors, background, bins)
-        with numba_threads(n_threads):
+        with kernel_threads(n_threads):
             render, t_final, last, median, pairs = _forward_numpy(*arrays, bins)
         if stats is not None:
             stats["pairs"] = pairs
@@ -118,14 +118,18 @@ class _RasterizeToPixels(torch.autograd.Function):
         ctx.geometry = (bins.width, bins.height, bins.tile_size, n_threads)
         ctx.stats = stats
         ctx.has_background = background is not None
-        ctx.save_for_backward(t_final_t, torch.from_numpy(last))
+        render_t = torch.from_numpy(render)
+        # The backward reads the render itself (the colour behind each entry is the pixel's
+        # total minus what is in front); saved as a tensor so an in-place edit of the output
+        # is caught by autograd instead of corrupting the gradients.
+        ctx.save_for_backward(t_final_t, torch.from_numpy(last), render_t)
         median_t = torch.from_numpy(median)
         ctx.mark_non_differentiable(median_t)
-        return torch.from_numpy(render), 1 - t_final_t, median_t
+        return render_t, 1 - t_final_t, median_t
 
     @staticmethod
     def backward(ctx, v_render, v_alpha, _v_median):
-        t_final_t, last_t = ctx.saved_tensors
+        t_final_t, last_t, render_t = ctx.saved_tensors
         means2d, conics, opacities, colors, bg, offs, ids = ctx.arrays
         width, height, tile_size, n_threads = ctx.geometry
         dtype = colors.dtype
@@ -137,7 +141,8 @@ class _RasterizeToPixels(torch.autograd.Function):
         v_render_np = as_numpy(v_render.to(t_final_t.dtype))
         v_alpha_np = as_numpy(v_alpha.to(t_final_t.dtype))
         grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
-        with numba_threads(n_threads):
+        tile_pairs = np.zeros(offs.shape[0] - 1, np.int64)
+        with kernel_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
                 entry_grads, written = entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
                 K.backward_kernel(
@@ -145,24 +150,24 @@ class _RasterizeToPixels(torch.autograd.Function):
                     conics,
                     opacities,
                     colors,
-                    bg,
                     offs,
                     ids,
                     width,
                     height,
                     tile_size,
                     _CONSTS[dtype],
+                    render_t.numpy(),
                     t_final_t.numpy(),
                     last_t.numpy(),
                     v_render_np,
                     v_alpha_np,
                     entry_grads,
                     written,
+                    tile_pairs,
                 )
                 sum_entries(entry_grads, written, ids, grads)
         if ctx.stats is not None:
-            active = (v_render != 0).any(-1) | (v_alpha != 0)  # as the kernel skips the rest
-            ctx.stats["pairs_backward"] = int(last_t[active].sum())
+            ctx.stats["pairs_backward"] = int(tile_pairs.sum())
         g = torch.from_numpy(grads)
         v_bg = None
         if ctx.has_background and ctx.needs_input_grad[4]:
@@ -227,7 +232,7 @@ def count_pairs(means2d, conics, opacities, bins: TileBins, n_threads: int | Non
     means2d, conics, opacities = (x.to(colors.dtype) for x in (means2d, conics, opacities))
     bins = _int_geometry(bins)
     arrays = _prepare(means2d, conics, opacities, colors, None, bins)
-    with numba_threads(n_threads):
+    with kernel_threads(n_threads):
         return _forward_numpy(*arrays, bins)[-1]
 
 

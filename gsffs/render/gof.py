@@ -36,7 +36,7 @@ from gsffs.render.reference import (
     T_MIN,
     pixel_rays,
 )
-from gsffs.threads import numba_threads
+from gsffs.threads import kernel_threads
 
 __all__ = ["N_PARAMS", "gof_ray_params", "ray_bounds", "rasterize_gof"]
 
@@ -166,7 +166,7 @@ class _RasterizeGof(torch.autograd.Function):
         med_pos = np.empty(hw, np.int32)
         median = np.empty(hw, np.int64)
         tile_pairs = np.zeros(tiles_x * tiles_y, np.int64)
-        with numba_threads(n_threads):
+        with kernel_threads(n_threads):
             if height > 0 and width > 0:
                 G.forward_kernel(
                     arrays[0], bounds, *arrays[1:], bg, rx, ry, offs, ids, width, height,
@@ -217,7 +217,7 @@ class _RasterizeGof(torch.autograd.Function):
             grad(v_dist, hw),
         )
         grads = np.zeros((n, G.N_GRAD_FIXED + n_ch), colors.dtype)
-        with numba_threads(n_threads):
+        with kernel_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
                 entry, written = entry_buffers(len(ids), G.N_GRAD_FIXED + n_ch, colors.dtype)
                 G.backward_kernel(

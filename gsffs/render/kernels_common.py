@@ -6,8 +6,11 @@ module holds what the two share:
 
 * :func:`tile_box`: the pixel rectangle of a tile;
 * :func:`composite`: one front-to-back compositing step of a pixel (transmittance update and
-  the termination test, which forward and backward must agree on bit for bit), and
-  :func:`add_weighted_channels`, the channel accumulation of one entry;
+  the termination test, which forward and backward must agree on bit for bit);
+* the channel stage: a pixel blends a Gaussian's whole channel vector with one weight, so
+  per tile the channels are matrix products (``np.dot``, BLAS) of the entries' weights over
+  the tile's pixels and the entries' channel rows (:func:`gather_rows`,
+  :func:`blend_channels`, :func:`write_channel_grads`);
 * :func:`fexp`: exp for the kernels, a float32 polynomial (numba has no SVML here, so
   ``math.exp`` does not vectorise) and ``math.exp`` in float64 (used by gradcheck);
 * the per-entry gradients: a backward kernel writes, per intersection entry (each entry
@@ -58,14 +61,32 @@ def composite(t_before, alpha, active, t_min, zero, one):
 
 
 @njit(inline="always")
-def add_weighted_channels(acc, weight, col, n_pix, n_ch, zero):
-    """acc[p] += weight[p] * col for the pixels the entry reached: sparse over pixels (a
-    Gaussian covers a fraction of its tiles), dense and contiguous over channels."""
-    for p in range(n_pix):
-        w = weight[p]
-        if w != zero:
-            for k in range(n_ch):
-                acc[p, k] += w * col[k]
+def gather_rows(table, ids, n):
+    """table[ids[:n]] as a fresh contiguous [max(n, 1), C] array (rows n.. unset)."""
+    rows = np.empty((max(n, 1), table.shape[1]), table.dtype)
+    for e in range(n):
+        rows[e] = table[ids[e]]
+    return rows
+
+
+@njit(inline="always")
+def blend_channels(weights, gids, n_used, colors, n_pix):
+    """[n_pix, C] sum over the tile's used entries e of weights[e, p] * colors[gids[e]]."""
+    if n_used == 0:
+        return np.zeros((n_pix, colors.shape[1]), colors.dtype)
+    return np.dot(weights[:n_used].T, gather_rows(colors, gids, n_used)[:n_used])
+
+
+@njit(inline="always")
+def write_channel_grads(out_entry_grads, col0, weights, used, n_used, dout):
+    """out_entry_grads[used[i], col0:] = weights[i] @ dout (dL/dcolour of each used entry)."""
+    if n_used == 0:
+        return
+    dcols = np.dot(weights[:n_used], dout)
+    for i in range(n_used):
+        j = used[i]
+        for k in range(dcols.shape[1]):
+            out_entry_grads[j, col0 + k] = dcols[i, k]
 
 
 def fexp(x):  # pragma: no cover - replaced by the overload inside jitted code

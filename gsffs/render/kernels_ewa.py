@@ -1,17 +1,31 @@
 """Numba CPU kernels of the EWA rasterize-to-pixels (forward and backward); host glue ``ewa``.
 
-Layout ("tile-SIMD", docs/method.md §5, scaffolding in ``kernels_common``): ``prange`` over
-tiles; inside a tile the Gaussians of its front-to-back list are the outer loop and the
-tile's pixels the inner, branch-free loop (selects instead of branches), so LLVM vectorises
-it. Per pixel the forward pass keeps the final transmittance and the count of list entries
-up to its last blended Gaussian; the backward pass walks back to front from there,
-recomputing alpha with the same inlined helper (:func:`_eval_alpha`) and reconstructing the
-transmittance by division, ``T_before = T_after / (1 - alpha)`` (the CUDA 3DGS design, no
-per-pair state).
+Layout (docs/method.md §5, scaffolding in ``kernels_common``): ``prange`` over tiles; inside a
+tile the Gaussians of its front-to-back list are the outer loop and the tile's pixels the
+inner, branch-free loop (selects instead of branches), so LLVM vectorises it. The per-pair
+work is scalar (alpha, transmittance, the geometric gradients); everything that runs over
+the C channels is a matrix product per tile (``np.dot``, BLAS), because a pixel blends a
+Gaussian's whole channel vector with one weight:
+
+* forward: the walk stores each entry's weights over the tile's pixels, then
+  ``render_tile = weights^T @ colours_of_the_entries``;
+* backward, front to back: ``cd = colours @ dL/drender^T`` (each entry's colour against each
+  pixel's upstream gradient) before the walk, and ``dL/dcolour = weights @ dL/drender``
+  after it.
+
+The backward walks front to back like the forward, so the transmittance in front of an
+entry is the forward's own product (no ``T / (1 - alpha)`` reconstruction), and the colour
+behind it is the pixel's total minus what is in front: per pixel
+``rest = render . dL/drender - dL/dalpha_out * T_final`` less ``w cd`` of every entry passed.
+Per pixel the forward keeps the final transmittance and the count of list entries up to its
+last blended Gaussian; the backward walks to the largest such count, recomputing alpha with
+the same inlined helper (:func:`_eval_alpha`), so the skip and termination tests agree with
+the forward bit for bit.
 
 The kernels are dtype-generic: constants come in a ``consts`` array of the input dtype
 (numba float literals are float64 and would silently promote float32 code), and the exp is
-``kernels_common.fexp``.
+``kernels_common.fexp``. The matrix products call BLAS from numba's threads: the host glue
+holds BLAS to one thread meanwhile (``gsffs.threads.kernel_threads``).
 
 Gradients are written per intersection entry into one [M, 6 + C] array, columns
 (mean x, mean y, conic a, b, c, opacity, colours...), then summed per Gaussian id in a fixed
@@ -25,7 +39,14 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from gsffs.render.kernels_common import add_weighted_channels, composite, fexp, tile_box
+from gsffs.render.kernels_common import (
+    blend_channels,
+    composite,
+    fexp,
+    gather_rows,
+    tile_box,
+    write_channel_grads,
+)
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 C_HALF, C_ALPHA_MAX, C_ALPHA_MIN, C_T_MIN, C_ONE, C_ZERO = range(6)
@@ -124,11 +145,12 @@ def forward_kernel(
         px = np.empty(n_pix, dtype)
         py = np.empty(n_pix, dtype)
         trans = np.empty(n_pix, dtype)
-        weight = np.empty(n_pix, dtype)
         active = np.empty(n_pix, dtype)  # 1 until the pixel terminates, then 0
         last = np.zeros(n_pix, np.int32)
         median = np.empty(n_pix, np.int32)
-        acc = np.zeros((n_pix, n_ch), dtype)
+        # Row e: the weights T alpha of the e-th entry that can reach a pixel (gid in gids[e]).
+        weights = np.empty((max(end - start, 1), n_pix), dtype)
+        gids = np.empty(max(end - start, 1), np.int32)
         for p in range(n_pix):
             ly = p // tw
             px[p] = x0 + p - ly * tw  # int -> dtype on store, then the +0.5 in dtype
@@ -140,6 +162,7 @@ def forward_kernel(
             median[p] = -1
 
         n_active = n_pix
+        n_used = 0
         pairs = 0  # each entry is tested by the pixels still active before it
         for j in range(start, end):
             gid = np.int32(flatten_ids[j])
@@ -150,11 +173,14 @@ def forward_kernel(
             cc = conics[gid, 2]
             op = opacities[gid]
             jj = np.int32(j - start + 1)
-            n_term = zero  # a float count: integer reductions of bools stop vectorisation
+            pairs += n_active
             r0, r1 = _row_range(my, ca, cb, cc, op, y0, th)
             if r1 <= r0:  # no pixel of this tile can reach alpha 1/255
-                pairs += n_active
                 continue
+            weight = weights[n_used]
+            gids[n_used] = gid
+            n_used += 1
+            n_term = zero  # a float count: integer reductions of bools stop vectorisation
             for p in range(n_pix):
                 _, _, alpha = _eval_alpha(
                     px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
@@ -167,12 +193,11 @@ def forward_kernel(
                 last[p] = jj if blend else last[p]
                 active[p] = zero if term else active[p]
                 n_term += one if term else zero
-            add_weighted_channels(acc, weight, colors[gid], n_pix, n_ch, zero)
-            pairs += n_active
             n_active -= int(n_term)
             if n_active == 0:
                 break
 
+        acc = blend_channels(weights, gids, n_used, colors, n_pix)  # [pixels, channels]
         for p in range(n_pix):
             ly = p // tw
             y = y0 + ly
@@ -192,27 +217,31 @@ def backward_kernel(
     conics,
     opacities,
     colors,
-    background,
     tile_offsets,
     flatten_ids,
     width,
     height,
     tile_size,
     consts,
+    render,
     t_final,
     last_ids,
     v_render,
     v_alpha,
     out_entry_grads,
     out_written,
+    out_tile_pairs,
 ):
-    """Back-to-front gradients, one tile per ``prange`` iteration.
+    """Front-to-back gradients, one tile per ``prange`` iteration.
 
-    ``out_entry_grads`` [M, 6 + C] receives per intersection entry the gradient of its
-    Gaussian summed over the tile's pixels: columns mean x, mean y, conic a, b, c, opacity,
-    then the C colours. Only the rows of entries that reach a pixel with a gradient are
-    written, and flagged in ``out_written`` [M] (zero-initialised): the others are left as
-    they are (no zeroing of the big array, and ``reduce_entries`` reads only the flagged).
+    ``render`` [H, W, C] is the forward's output (background included), ``v_render`` /
+    ``v_alpha`` the upstream gradients. ``out_entry_grads`` [M, 6 + C] receives per
+    intersection entry the gradient of its Gaussian summed over the tile's pixels: columns
+    mean x, mean y, conic a, b, c, opacity, then the C colours. Only the rows of entries that
+    reach a pixel with a gradient are written, and flagged in ``out_written`` [M]
+    (zero-initialised): the others are left as they are (no zeroing of the big array, and
+    ``reduce_entries`` reads only the flagged). ``out_tile_pairs`` [n_tiles]: the pairs
+    walked (per pixel with a gradient, the entries up to its last blended Gaussian).
     """
     dtype = means2d.dtype
     half = consts[C_HALF]
@@ -230,32 +259,27 @@ def backward_kernel(
 
         px = np.empty(n_pix, dtype)
         py = np.empty(n_pix, dtype)
-        trans = np.empty(n_pix, dtype)  # transmittance after the current entry
-        extra = np.empty(n_pix, dtype)  # (dL/dA - bg . dL/drender) * T_final
+        trans = np.empty(n_pix, dtype)  # transmittance in front of the current entry
+        rest = np.empty(n_pix, dtype)  # (colour behind the current entry) . dL/drender - extra
         last = np.empty(n_pix, np.int32)
         dout = np.empty((n_pix, n_ch), dtype)
-        rec = np.zeros((n_pix, n_ch), dtype)  # colour blended behind the current entry
-        dcol = np.empty(n_ch, dtype)
-        dot = np.empty(n_pix, dtype)
-        p_alpha = np.empty(n_pix, dtype)
-        p_tb = np.empty(n_pix, dtype)
-        p_w = np.empty(n_pix, dtype)
-        p_g = np.empty(n_pix, dtype)
         # Only pixels with a non-zero upstream gradient are kept (compacted to the front): the
         # others add exactly zero to every entry. Losses on sampled pixels (the joint phase's
         # cross-view render) thus pay for their pixels, not for the image.
         max_last = 0
         n_act = 0
+        pairs = 0
         for q in range(n_pix):
             ly = q // tw
             y = y0 + ly
             x = x0 + q - ly * tw
-            bgdot = zero
-            nonzero = v_alpha[y, x] != zero
+            va = v_alpha[y, x]
+            nonzero = va != zero
+            rd = zero
             for k in range(n_ch):
                 d = v_render[y, x, k]
                 dout[n_act, k] = d
-                bgdot += d * background[k]
+                rd += d * render[y, x, k]
                 nonzero |= d != zero
             if not nonzero:
                 continue
@@ -265,73 +289,73 @@ def backward_kernel(
             py[p] = y
             px[p] = px[p] + half
             py[p] = py[p] + half
-            tf = t_final[y, x]
-            trans[p] = tf
+            trans[p] = one
             last[p] = last_ids[y, x]
+            pairs += last_ids[y, x]
             max_last = max(max_last, last_ids[y, x])
-            extra[p] = (v_alpha[y, x] - bgdot) * tf
-        n_pix = n_act  # from here on, the tile's active pixels only
+            # render . d = (sum of w c + T_final bg) . d; the T_final terms of dL/dalpha:
+            # d(T_final)/d(alpha_i) = -T_final / (1 - alpha_i) for the background and alpha.
+            rest[p] = rd - va * t_final[y, x]
+        out_tile_pairs[t] = pairs
+        if max_last == 0:
+            continue
 
-        for jl in range(max_last - 1, -1, -1):
-            j = start + jl
-            gid = flatten_ids[j]
+        # The entries that can reach a pixel of this tile: only their colours enter the
+        # products below.
+        cand = np.empty(max_last, np.int64)
+        n_cand = 0
+        for e in range(max_last):
+            gid = flatten_ids[start + e]
+            r0, r1 = _row_range(
+                means2d[gid, 1], conics[gid, 0], conics[gid, 1], conics[gid, 2],
+                opacities[gid], y0, th,
+            )  # fmt: skip
+            cand[n_cand] = e
+            n_cand += r1 > r0
+        if n_cand == 0:
+            continue
+        cand_ids = np.empty(n_cand, np.int64)
+        for i in range(n_cand):
+            cand_ids[i] = flatten_ids[start + cand[i]]
+        d_act = dout[:n_act]
+        col_dot = np.dot(gather_rows(colors, cand_ids, n_cand), d_act.T)  # colour . dL/drender
+        weights = np.empty((n_cand, n_act), dtype)  # rows of the entries that blend
+        used = np.empty(n_cand, np.int64)
+        n_used = 0
+        for i in range(n_cand):
+            e = cand[i]
+            j = start + e
+            gid = cand_ids[i]
             mx = means2d[gid, 0]
             my = means2d[gid, 1]
             ca = conics[gid, 0]
             cb = conics[gid, 1]
             cc = conics[gid, 2]
             op = opacities[gid]
-            alpha_sum = zero
-            r0, r1 = _row_range(my, ca, cb, cc, op, y0, th)
-            if r1 <= r0:  # no pixel of this tile can reach alpha 1/255
-                continue
-            for p in range(n_pix):
-                _, g, alpha = _eval_alpha(
-                    px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
-                )
-                alpha = alpha if jl < last[p] else zero
-                t_before = trans[p] / (one - alpha)
-                p_alpha[p] = alpha
-                p_tb[p] = t_before
-                p_w[p] = alpha * t_before
-                p_g[p] = g
-                dot[p] = zero
-                alpha_sum += alpha  # a float sum: integer reductions stop vectorisation
-            if alpha_sum == zero:
-                continue
-            col = colors[gid]
-            dcol[:] = zero
-            for p in range(n_pix):
-                alpha = p_alpha[p]
-                if alpha > zero:
-                    w = p_w[p]
-                    dt = zero
-                    for k in range(n_ch):
-                        d = dout[p, k]
-                        r = rec[p, k]
-                        diff = col[k] - r
-                        dt += diff * d
-                        dcol[k] += w * d
-                        rec[p, k] = r + alpha * diff
-                    dot[p] = dt
-            out_written[j] = 1
-            for k in range(n_ch):
-                out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
+            weight = weights[n_used]
+            cd_e = col_dot[i]
+            alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             g_mx = zero
             g_my = zero
             g_a = zero
             g_b = zero
             g_c = zero
             g_o = zero
-            for p in range(n_pix):
-                alpha = p_alpha[p]
-                one_m = one - alpha
-                g = p_g[p]
-                v = op * g
-                d_alpha = p_tb[p] * dot[p] + extra[p] / one_m
-                d_alpha = d_alpha if (alpha > zero) & (v <= alpha_max) else zero
+            for p in range(n_act):
                 dx = px[p] - mx
                 dy = py[p] - my
+                _, g, alpha = _eval_alpha(dx, dy, ca, cb, cc, op, half, alpha_max, alpha_min, zero)
+                alpha = alpha if e < last[p] else zero
+                alpha_sum += alpha
+                one_m = one - alpha
+                v = op * g
+                t_before = trans[p]
+                w = alpha * t_before
+                weight[p] = w
+                cd = cd_e[p]
+                behind = rest[p] - w * cd
+                d_alpha = t_before * cd - behind / one_m
+                d_alpha = d_alpha if (alpha > zero) & (v <= alpha_max) else zero
                 g_o += d_alpha * g
                 dv = d_alpha * v  # = -dL/dsigma
                 g_mx += dv * (ca * dx + cb * dy)
@@ -339,10 +363,17 @@ def backward_kernel(
                 g_a -= dv * half * dx * dx
                 g_b -= dv * dx * dy
                 g_c -= dv * half * dy * dy
-                trans[p] = p_tb[p]
+                rest[p] = behind
+                trans[p] = t_before * one_m
+            if alpha_sum == zero:
+                continue
+            used[n_used] = j
+            n_used += 1
+            out_written[j] = 1
             out_entry_grads[j, 0] = g_mx
             out_entry_grads[j, 1] = g_my
             out_entry_grads[j, 2] = g_a
             out_entry_grads[j, 3] = g_b
             out_entry_grads[j, 4] = g_c
             out_entry_grads[j, 5] = g_o
+        write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, d_act)

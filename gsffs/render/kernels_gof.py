@@ -2,10 +2,14 @@
 
 Same layout as the EWA kernels (``kernels_ewa``, scaffolding in ``kernels_common``,
 docs/method.md §5): ``prange`` over tiles, the tile's front-to-back list outer, its pixels
-inner and branch-free so LLVM vectorises them; per pixel the forward keeps the final
-transmittance and the count of entries up to its last blended Gaussian, and the backward
-walks back to front from there, recomputing alpha with the one inlined helper
-:func:`_ray_eval` and the transmittance by division.
+inner and branch-free so LLVM vectorises them, the C channels as per-tile matrix products
+(``kernels_common.blend_channels`` / ``write_channel_grads``, and ``colours @ dL/drender^T``
+before the backward walk); per pixel the forward keeps the final transmittance and the
+count of entries up to its last blended Gaussian, and the backward walks back to front from
+there, recomputing alpha with the one inlined helper :func:`_ray_eval` and the
+transmittance by division. (The EWA backward walks front to back instead; here the
+distortion's gradient needs the totals behind each entry, which the running sum S below
+carries back to front.)
 
 Per Gaussian the kernels read 20 ray-space numbers (``gof.gof_ray_params``): ``W`` (0..8,
 row-major 3x3), ``K`` (9..14, the first two columns of a 3x3, row-major 3x2), ``u``
@@ -41,7 +45,14 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from gsffs.render.kernels_common import add_weighted_channels, composite, fexp, tile_box
+from gsffs.render.kernels_common import (
+    blend_channels,
+    composite,
+    fexp,
+    gather_rows,
+    tile_box,
+    write_channel_grads,
+)
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 (
@@ -214,7 +225,10 @@ def forward_kernel(
         ry_lo, ry_hi = float(rays_y[y0]), float(rays_y[y0 + th - 1])
         trans = np.full(n_pix, one, dtype)
         active = np.full(n_pix, one, dtype)  # 1 until the pixel terminates, then 0
-        weight = np.empty(n_pix, dtype)
+        # Row e: the weights T alpha of the e-th entry that can reach a pixel (gid in gids[e]).
+        weights = np.empty((max(end - start, 1), n_pix), dtype)
+        gids = np.empty(max(end - start, 1), np.int32)
+        n_used = 0
         last = np.zeros(n_pix, np.int32)
         med_pos = np.zeros(n_pix, np.int32)
         med_id = np.full(n_pix, -1, np.int32)
@@ -226,7 +240,6 @@ def forward_kernel(
         dist = np.zeros(n_pix, dtype)
         dist1 = np.zeros(n_pix, dtype)
         dist2 = np.zeros(n_pix, dtype)
-        acc = np.zeros((n_pix, n_ch), dtype)
         # Distortion is invariant to shifting every m of a pixel by one constant: measure m
         # from the NDC depth of the tile's front entry (on its first pixel's ray), so that
         # float32 does not cancel ~m^2 terms (a per-tile scalar: one more per-pixel array
@@ -251,6 +264,9 @@ def forward_kernel(
             if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
                 pairs += n_active
                 continue
+            weight = weights[n_used]
+            gids[n_used] = gid
+            n_used += 1
             for p in range(n_pix):
                 d0, d1, d2, _, _, _, _, _, _, _, t, _, _, alpha = _ray_eval(
                     rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
@@ -285,12 +301,12 @@ def forward_kernel(
                 dist[p] += err * w
                 dist1[p] = d1p + m * w
                 dist2[p] = d2p + m * m * w
-            add_weighted_channels(acc, weight, colors[gid], n_pix, n_ch, zero)
             pairs += n_active
             n_active -= int(n_term)
             if n_active == 0:
                 break
 
+        acc = blend_channels(weights, gids, n_used, colors, n_pix)  # [pixels, channels]
         for p in range(n_pix):
             ly = p // tw
             y = y0 + ly
@@ -388,11 +404,8 @@ def backward_kernel(
         vmed = np.empty(n_pix, dtype)
         vdist = np.empty(n_pix, dtype)
         dout = np.empty((n_pix, n_ch), dtype)
-        dcol = np.empty(n_ch, dtype)
         p_alpha = np.empty(n_pix, dtype)
         p_tb = np.empty(n_pix, dtype)
-        p_w = np.empty(n_pix, dtype)
-        p_gc = np.empty(n_pix, dtype)
         m_ref = dist_mref[tile]  # the forward's distortion shift (a constant)
         max_last = 0
         for p in range(n_pix):
@@ -419,7 +432,14 @@ def backward_kernel(
                 dout[p, k] = d
                 bgdot += d * background[k]
             extra[p] = (v_alpha[y, x] - bgdot) * tf
+        if max_last == 0:
+            continue
 
+        cols = gather_rows(colors, flatten_ids[start : start + max_last], max_last)
+        col_dot = np.dot(cols, dout.T)  # [entries, pixels]: colour . dL/drender
+        weights = np.empty((max_last, n_pix), dtype)  # rows of the entries that blend
+        used = np.empty(max_last, np.int64)
+        n_used = 0
         for jl in range(max_last - 1, -1, -1):
             j = start + jl
             gid = flatten_ids[j]
@@ -436,25 +456,14 @@ def backward_kernel(
                 t_before = trans[p] / (one - alpha)
                 p_alpha[p] = alpha
                 p_tb[p] = t_before
-                p_w[p] = alpha * t_before
-                p_gc[p] = zero
                 alpha_sum += alpha  # a float sum: integer reductions stop vectorisation
             if alpha_sum == zero:
                 continue
-            col = colors[gid]
-            dcol[:] = zero
-            for p in range(n_pix):
-                if p_alpha[p] > zero:
-                    w = p_w[p]
-                    gc = zero
-                    for k in range(n_ch):
-                        d = dout[p, k]
-                        gc += col[k] * d
-                        dcol[k] += w * d
-                    p_gc[p] = gc
             out_written[j] = 1
-            for k in range(n_ch):
-                out_entry_grads[j, N_GRAD_FIXED + k] = dcol[k]
+            weight = weights[n_used]
+            used[n_used] = j
+            n_used += 1
+            gc_e = col_dot[jl]
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W
             k00 = k01 = k10 = k11 = k20 = k21 = zero  # K
             se0 = se1 = se2 = zero  # sum of dL/de (-> u)
@@ -468,7 +477,8 @@ def backward_kernel(
                 )
                 n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
                 tb = p_tb[p]
-                w = p_w[p]
+                w = alpha * tb
+                weight[p] = w
                 one_m = one - alpha
                 ts = t if on else one
                 m = ndc * (one - near / ts) - m_ref
@@ -478,7 +488,7 @@ def backward_kernel(
                 dv_dist = vdist[p]
                 # dL/dw of this pair (normal = -(M r) inv_len).
                 gwt = (
-                    p_gc[p]
+                    gc_e[p]
                     - inv_len * (n0 * vnx[p] + n1 * vny[p] + n2 * vnz[p])
                     + ts * vdep[p]
                     + (m * m * at - two * m * dd1 + d2_tot[p]) * dv_dist
@@ -557,3 +567,4 @@ def backward_kernel(
             out_entry_grads[j, 18] = b1
             out_entry_grads[j, 19] = b2
             out_entry_grads[j, 20] = g_o
+        write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)

@@ -306,15 +306,18 @@ def rasterize(
             bg,
             n_threads,
         )
+    # One split (its backward is one concatenation) instead of a slice and an index (each
+    # backward a zero fill and a copy of the whole [H, W, C + 1] map, then their sum).
+    render, depth_sum = render.split([n_ch, 1], dim=-1)
     has = alpha > 0
-    depth = torch.where(has, render[..., n_ch] / torch.where(has, alpha, 1.0), 0.0)
+    depth = torch.where(has, depth_sum[..., 0] / torch.where(has, alpha, 1.0), 0.0)
     if bins.n_intersections == 0:
         median_depth = depth.new_zeros(height, width)
     else:
         found = median_ids >= 0
         median_depth = torch.where(found, proj.depths[median_ids.clamp(min=0)], 0.0)
     return RenderOutput(
-        render=render[..., :n_ch],
+        render=render,
         alpha=alpha,
         depth=depth,
         median_depth=median_depth,
