@@ -43,6 +43,10 @@ class FeatureConfig:
     lambda_pro: float = 0.5
     lambda_ce: float = 0.5
     lambda_tv: float = 0.1
+    # True: a joint step encodes only the Gaussians its views see and updates only the plane
+    # texels it reads (gsffs/train/features.py, gsffs/train/sparse_adam.py); False: every
+    # Gaussian, every texel, as before (the reference the tests and benchmarks compare with).
+    sparse_step: bool = True
 
 
 class FeatureField(torch.nn.Module):

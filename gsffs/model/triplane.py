@@ -29,6 +29,8 @@ without a copy and a texel's D-vector is one cache line for D=16 float32. Checkp
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -255,6 +257,114 @@ class _TotalVariation(torch.autograd.Function):
         return out
 
 
+class FrameSample(torch.autograd.Function):
+    """g [N, D] = sum_p sum_k weights[k] bilinear(planes[p], uv_k) with the positions given as
+    kernel frames (see :meth:`TriplaneField.kernel_frames`); numba, CPU.
+
+    ``planes`` [3, R, R, D] channels-last, ``frames`` [N, 3, 6], ``offsets`` [K, 2] and
+    ``weights`` [K] constants, ``plan`` a :class:`SampleOrder` of these frames. With a
+    ``grad_sink`` ([3, R, R, D] numpy array, zero where the taps land) the plane gradient is
+    added into it and autograd gets none, so ``planes.grad`` stays untouched (the sparse
+    optimiser reads the sink); without, it is returned as usual. Gradients: frames (and
+    planes without a sink).
+    """
+
+    @staticmethod
+    def forward(ctx, planes, frames, offsets, weights, plan, grad_sink):  # noqa: D102
+        if planes.device.type != "cpu" or frames.device.type != "cpu":
+            raise InputError("the numba triplane backend needs CPU tensors")
+        if frames.ndim != 3 or frames.shape[1:] != (3, 6) or frames.dtype != planes.dtype:
+            raise InputError(f"frames must be [N, 3, 6] {planes.dtype}, got {tuple(frames.shape)}")
+        pc = planes.detach().contiguous()
+        fc = frames.detach().contiguous()
+        off = offsets.to(planes.dtype).contiguous()
+        w = weights.to(planes.dtype).contiguous()
+        consts = kernels.make_consts(pc.numpy().dtype, planes.shape[1])
+        out = np.empty((frames.shape[0], planes.shape[3]), dtype=pc.numpy().dtype)
+        kernels.frames_forward(
+            pc.numpy(), fc.numpy(), off.numpy(), w.numpy(), plan.orders, consts, out
+        )
+        ctx.save_for_backward(pc, fc, off, w)
+        ctx.state = (plan.orders, plan.edges[planes.shape[1]], consts, grad_sink)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # noqa: D102
+        pc, fc, off, w = ctx.saved_tensors
+        orders, edges, consts, sink = ctx.state
+        go = grad_out.to(pc.dtype).contiguous().numpy()
+        grad_planes = grad_frames = None  # with a sink, None: planes.grad stays untouched
+        if sink is not None or ctx.needs_input_grad[0]:
+            target = sink
+            if target is None:
+                grad_planes = torch.zeros(pc.shape, dtype=pc.dtype)
+                target = grad_planes.numpy()
+            kernels.frames_backward_planes(
+                fc.numpy(), off.numpy(), w.numpy(), orders, consts, go, edges, target
+            )
+        if ctx.needs_input_grad[1]:
+            grad_frames = torch.empty(fc.shape, dtype=fc.dtype)
+            kernels.frames_backward_frames(
+                pc.numpy(),
+                fc.numpy(),
+                off.numpy(),
+                w.numpy(),
+                orders,
+                consts,
+                go,
+                grad_frames.numpy(),
+            )
+        return grad_planes, grad_frames, None, None, None, None
+
+
+class _SubsetTotalVariation(torch.autograd.Function):
+    """The TV term of :class:`_TotalVariation` on the neighbour pairs that touch a texel subset,
+    its gradient (the full TV gradient at those texels, nowhere else) added into a sink."""
+
+    @staticmethod
+    def forward(ctx, planes, member, texels, grad_sink):  # noqa: D102
+        pc = planes.detach().contiguous()
+        _, n_r, n_c, n_d = pc.shape
+        rows, cols = kernels.tv_forward_subset(pc.numpy(), member, texels)
+        n_rows, n_cols = 3 * max(n_r - 1, 0) * n_c * n_d, 3 * n_r * max(n_c - 1, 0) * n_d
+        ctx.state = (pc, texels, grad_sink, n_rows, n_cols)
+        return planes.new_tensor(0.5 * (rows / n_rows + cols / n_cols))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):  # noqa: D102
+        pc, texels, sink, n_rows, n_cols = ctx.state
+        g = float(grad)
+        scales = np.array([0.5 * g / n_rows, 0.5 * g / n_cols, 0.0], dtype=pc.numpy().dtype)
+        kernels.tv_backward_subset(pc.numpy(), texels, scales, sink)
+        return None, None, None, None
+
+
+@dataclass
+class SampleOrder:
+    """The kernels' visiting order of a set of kernel frames: per plane a Morton order of the
+    items ([3, N]) and, per plane resolution, the row bands of the plane gradient."""
+
+    orders: np.ndarray
+    edges: dict[int, np.ndarray]
+
+    @classmethod
+    def of(cls, frames: torch.Tensor, resolutions: list[int], n_bands: int = 2) -> SampleOrder:
+        res = sorted(set(int(r) for r in resolutions))
+        orders, edges = kernels.frame_orders(
+            frames.detach().contiguous().numpy(), MORTON_BITS, np.array(res, np.int64), n_bands
+        )
+        return cls(orders, {r: edges[i] for i, r in enumerate(res)})
+
+
+def dilate_texels(mark: np.ndarray) -> np.ndarray:
+    """[3, R, R] uint8 texel mask grown by its 4-neighbours (the TV term's pairs)."""
+    out = np.empty_like(mark)
+    kernels.dilate_marks(mark, out)
+    return out
+
+
 def sample_planes(
     planes_cl: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, n_bands: int = 2
 ) -> torch.Tensor:
@@ -477,6 +587,79 @@ class TriplaneField(torch.nn.Module):
             # point_k = center + A @ offset_k  -> [N, 25, 2]
             uvs.append(center[:, None, :] + torch.einsum("nij,kj->nki", a, offsets))
         return torch.stack(uvs, 1)
+
+    def kernel_frames(
+        self, means: torch.Tensor, cov: torch.Tensor | tuple[torch.Tensor, torch.Tensor], mode: str
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The sample positions of Gaussians as kernel frames: (frames [N, 3, 6], offsets
+        [K, 2], weights [K]); tap k of plane p sits at frames[:, p, :2] + A @ offsets[k] with
+        A = frames[:, p, 2:].reshape(2, 2) (differentiable in means and covariances).
+
+        The same positions as the "kernel" / "center" lookups of :meth:`forward` (kernel:
+        the 5x5 grid; center: one tap at the center), without the [N, 3, K, 2] tensor.
+        Fields over the same box with the same ``axes`` share them (:meth:`same_frames_as`).
+        """
+        dtype = self.planes.dtype
+        m_n = self.normalize(means.to(dtype))
+        if mode == "center":
+            centers = torch.stack([m_n[:, list(ax)] for ax in PLANE_AXES], 1)  # [N, 3, 2]
+            frames = torch.cat([centers, centers.new_zeros(len(means), 3, 4)], 2)
+            return frames, torch.zeros(1, 2, dtype=dtype), torch.ones(1, dtype=dtype)
+        if mode != "kernel":
+            raise ValueError(f"mode must be 'kernel' or 'center', got {mode!r}")
+        if isinstance(cov, (tuple, list)):
+            cov = _covariance(*cov)
+        h = self.box_half_size.to(dtype)
+        cov_n = cov.to(dtype) / (h[:, None] * h[None, :])
+        per_plane = []
+        for i, j in PLANE_AXES:
+            sxx, sxy, syy = cov_n[:, i, i], cov_n[:, i, j], cov_n[:, j, j]
+            if self.axes == "principal":
+                a = _principal_axes(sxx, sxy, syy, eps=1e-6)
+            else:
+                a = _sqrtm_axes(sxx, sxy, syy)
+            center = torch.stack([m_n[:, i], m_n[:, j]], -1)
+            per_plane.append(torch.cat([center, a.reshape(-1, 4)], -1))  # [N, 6]
+        offsets = _KERNEL_OFFSETS.to(dtype)
+        return torch.stack(per_plane, 1), offsets, _KERNEL_WEIGHTS.to(dtype)
+
+    def same_frames_as(self, other: TriplaneField) -> bool:
+        """Whether ``other`` computes the same kernel frames (same box, axes and dtype)."""
+        return (
+            self.axes == other.axes
+            and self.planes.dtype == other.planes.dtype
+            and torch.equal(self.box_center, other.box_center)
+            and torch.equal(self.box_half_size, other.box_half_size)
+        )
+
+    def sample_frames(
+        self,
+        frames: torch.Tensor,
+        offsets: torch.Tensor,
+        weights: torch.Tensor,
+        order: SampleOrder,
+        grad_sink: np.ndarray | None = None,
+    ) -> torch.Tensor:
+        """Features [N, D] at kernel frames (numba; see :class:`FrameSample`). With a
+        ``grad_sink`` the plane gradient goes there instead of to ``planes.grad``."""
+        return FrameSample.apply(self._planes_cl(), frames, offsets, weights, order, grad_sink)
+
+    def touched_texels(self, frames: torch.Tensor, offsets: torch.Tensor) -> np.ndarray:
+        """[3, R, R] uint8: 1 where a bilinear tap of the frames reads a texel."""
+        dtype = self.planes.dtype
+        mark = np.zeros((3, self.resolution, self.resolution), dtype=np.uint8)
+        fr = frames.detach().to(dtype).contiguous().numpy()
+        consts = kernels.make_consts(fr.dtype, self.resolution)
+        kernels.frames_touch(fr, offsets.to(dtype).contiguous().numpy(), consts, mark)
+        return mark
+
+    def total_variation_subset(
+        self, member: np.ndarray, texels: np.ndarray, grad_sink: np.ndarray
+    ) -> torch.Tensor:
+        """L_TVL on the neighbour pairs with an end in a texel subset (``member`` [3, R, R]
+        uint8, ``texels`` its flat indices); the backward adds the full TV gradient at those
+        texels (and only there) into ``grad_sink`` (numba, CPU)."""
+        return _SubsetTotalVariation.apply(self._planes_cl(), member, texels, grad_sink)
 
     def _kernel_chunk(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
         dtype = self.planes.dtype

@@ -51,6 +51,7 @@ from gsffs.train.losses import (
     photometric_loss,
     psnr,
 )
+from gsffs.train.sparse_adam import SparsePlaneAdam
 
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
 
@@ -102,6 +103,8 @@ class Trainer:
         self._order: list[int] = []
         self.features: FeatureField | None = None
         self.joint: JointStep | None = None
+        # The triplanes' optimiser when features.sparse_step (else they are in self.optimizer).
+        self.plane_optimizer: SparsePlaneAdam | None = None
 
     # ---- setup ----------------------------------------------------------------------------
     def init_model(self) -> None:
@@ -160,10 +163,12 @@ class Trainer:
         if self.features is None:
             return []
         f = self.cfg.features
-        groups = [
-            {"params": [tp.planes], "lr": f.lr_triplane, "name": f"triplane_{lv}"}
-            for lv, tp in self.features.triplanes.items()
-        ]
+        groups = []
+        if not self._sparse_planes:
+            groups = [
+                {"params": [tp.planes], "lr": f.lr_triplane, "name": f"triplane_{lv}"}
+                for lv, tp in self.features.triplanes.items()
+            ]
         groups.append(
             {
                 "params": self.features.encoders.trainable_parameters(),
@@ -187,9 +192,22 @@ class Trainer:
         for group in self._feature_groups():
             self.optimizer.add_param_group(group)
 
+    @property
+    def _sparse_planes(self) -> bool:
+        """The sparse joint step's optimiser runs numba kernels: CPU planes only."""
+        return self.cfg.features.sparse_step and all(
+            tp.planes.device.type == "cpu" for tp in self.features.triplanes.values()
+        )
+
     def _attach_joint(self) -> None:
         dist = self.scene.scale_facts()["median_camera_distance"]
         self.joint = JointStep(self.cfg.features, self.features, self.generator, dist)
+        self.plane_optimizer = None
+        if self._sparse_planes:
+            # Same hyper-parameters as the dense group it replaces (see _make_optimizer).
+            planes = {f"triplane_{lv}": tp.planes for lv, tp in self.features.triplanes.items()}
+            self.plane_optimizer = SparsePlaneAdam(planes, self.cfg.features.lr_triplane)
+            self.joint.plane_optimizer = self.plane_optimizer
 
     @property
     def in_joint_phase(self) -> bool:
@@ -266,7 +284,9 @@ class Trainer:
         with self._timed("render"):
             colors = self.model.colors(view.center, min(it // g.sh_degree_interval, g.sh_degree))
             if self.joint is not None:  # RGB and the feature levels in the same passes
-                per_g = self.joint.per_gaussian(self.model)
+                pose_b = self.joint.nearby_pose(view.w2c)
+                poses = [view.w2c] + ([pose_b] if pose_b is not None else [])
+                per_g = self.joint.per_gaussian(self.model, poses, view.camera, self.filter_3d)
                 rendered = self._render_joint(colors, per_g, view)
                 out = rendered.full
             else:
@@ -282,6 +302,7 @@ class Trainer:
                 view,
                 self.filter_3d,
                 self.cfg.n_threads or None,
+                pose_b=pose_b,
                 timed=self._timed,
             )
             if joint_loss is not None:
@@ -297,6 +318,8 @@ class Trainer:
         with self._timed("update"):  # Adam, prototypes, densification, 3D filter
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
+            if self.plane_optimizer is not None:
+                self.plane_optimizer.step()
             if self.joint is not None:
                 self.joint.update_prototypes(per_g)
             self._after_densify(
@@ -346,6 +369,8 @@ class Trainer:
     def _skip_step(self, terms: dict[str, float]) -> dict[str, float]:
         """A non-finite loss: apply nothing, count it, stop after MAX_BAD_STEPS in a row."""
         self.optimizer.zero_grad(set_to_none=True)
+        if self.plane_optimizer is not None:
+            self.plane_optimizer.discard()
         self.bad_steps += 1
         if self.bad_steps >= MAX_BAD_STEPS:
             raise TrainingError(
@@ -384,6 +409,12 @@ class Trainer:
                 tensors[f"adam.{key}.exp_avg"] = state["exp_avg"].contiguous()
                 tensors[f"adam.{key}.exp_avg_sq"] = state["exp_avg_sq"].contiguous()
                 steps[key] = float(state["step"])
+        if self.plane_optimizer is not None:  # the dense optimiser's keys: files interchange
+            for name in self.plane_optimizer.planes:
+                exp_avg, exp_avg_sq, step = self.plane_optimizer.state(name)  # flushes
+                tensors[f"adam.{name}.0.exp_avg"] = exp_avg.contiguous()
+                tensors[f"adam.{name}.0.exp_avg_sq"] = exp_avg_sq.contiguous()
+                steps[f"{name}.0"] = float(step)
         if self.appearance is not None:
             tensors.update(self.appearance.tensors())
         tensors.update(self.strategy.state_tensors())
@@ -397,7 +428,7 @@ class Trainer:
             "extent": self.extent,
         }
         if self.features is not None:
-            tensors.update(self.features.tensors())
+            tensors.update(self.features.tensors())  # planes flushed above
             meta["features"] = self.features.meta()
         save_checkpoint(self.checkpoint_path, tensors, meta)
 
@@ -422,6 +453,15 @@ class Trainer:
                         "exp_avg": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg"]),
                         "exp_avg_sq": torch.empty_like(p).copy_(tensors[f"adam.{key}.exp_avg_sq"]),
                     }
+        if self.plane_optimizer is not None:
+            for name in self.plane_optimizer.planes:
+                if f"adam.{name}.0.exp_avg" in tensors:
+                    self.plane_optimizer.load_state(
+                        name,
+                        tensors[f"adam.{name}.0.exp_avg"],
+                        tensors[f"adam.{name}.0.exp_avg_sq"],
+                        int(meta["adam_steps"][f"{name}.0"]),
+                    )
         self.strategy.load_state_tensors(tensors)
         self.generator.set_state(tensors["rng.generator"])
         torch.set_rng_state(tensors["rng.torch"])
@@ -442,6 +482,8 @@ class Trainer:
         return path
 
     def save_model(self) -> None:
+        if self.plane_optimizer is not None:
+            self.plane_optimizer.flush()  # the planes as the dense optimiser has them
         model_dir = self.run_dir / "model"
         self.model.save_ply(model_dir / "gaussians.ply")
         tensors = self.model.tensors()
