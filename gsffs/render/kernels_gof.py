@@ -404,8 +404,6 @@ def backward_kernel(
         vmed = np.empty(n_pix, dtype)
         vdist = np.empty(n_pix, dtype)
         dout = np.empty((n_pix, n_ch), dtype)
-        p_alpha = np.empty(n_pix, dtype)
-        p_tb = np.empty(n_pix, dtype)
         m_ref = dist_mref[tile]  # the forward's distortion shift (a constant)
         max_last = 0
         for p in range(n_pix):
@@ -447,36 +445,25 @@ def backward_kernel(
                 continue
             g = _load(geom, gid)
             op = opacities[gid]
-            alpha_sum = zero
-            for p in range(n_pix):
-                alpha = _ray_eval(rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one)[
-                    13
-                ]
-                alpha = alpha if jl < last[p] else zero
-                t_before = trans[p] / (one - alpha)
-                p_alpha[p] = alpha
-                p_tb[p] = t_before
-                alpha_sum += alpha  # a float sum: integer reductions stop vectorisation
-            if alpha_sum == zero:
-                continue
-            out_written[j] = 1
             weight = weights[n_used]
-            used[n_used] = j
-            n_used += 1
             gc_e = col_dot[jl]
+            alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W
             k00 = k01 = k10 = k11 = k20 = k21 = zero  # K
             se0 = se1 = se2 = zero  # sum of dL/de (-> u)
             b0 = b1 = b2 = zero  # B
             g_o = zero
+            # One pass per entry: a pixel the entry does not blend (alpha 0) leaves T, S and
+            # every sum unchanged, so an entry that blends nowhere is simply not written.
             for p in range(n_pix):
-                alpha = p_alpha[p]
-                on = alpha > zero
-                d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, _ = _ray_eval(
+                d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, alpha = _ray_eval(
                     rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
                 )
+                alpha = alpha if jl < last[p] else zero
+                alpha_sum += alpha
+                on = alpha > zero
                 n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
-                tb = p_tb[p]
+                tb = trans[p] / (one - alpha)
                 w = alpha * tb
                 weight[p] = w
                 one_m = one - alpha
@@ -545,6 +532,11 @@ def backward_kernel(
                 b0 += d_b * x_
                 b1 += d_b * y_
                 b2 += d_b
+            if alpha_sum == zero:
+                continue
+            out_written[j] = 1
+            used[n_used] = j
+            n_used += 1
             out_entry_grads[j, 0] = s00
             out_entry_grads[j, 1] = s01
             out_entry_grads[j, 2] = s02
