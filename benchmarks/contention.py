@@ -12,6 +12,9 @@ out as threads become free).
     python benchmarks/contention.py [--threads 2] [--chunksize 0 1 4] \\
         [--json benchmarks/results/contention.json]
 
+Beside the busy process each figure is timed twice: at the threads asked for, and at as many
+threads as there are free cores (``gsffs.threads.adapt_threads``).
+
 The joint step is the quick demo's (``room-quick`` profile on the generated quick room): its
 geometry phase is trained first (a minute or so), then joint steps are timed.
 """
@@ -29,7 +32,7 @@ from statistics import median
 from common import median_ms, write_report
 from render import QUICK, calibrate_scale, make_scene, matmul_gflops
 
-from gsffs.threads import set_threads
+from gsffs.threads import adapt_threads, set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 BUSY = "while True: pass"  # one single-threaded process that never sleeps
@@ -75,20 +78,28 @@ def joint_step(workdir: Path):
     return trainer.step
 
 
-def measure(step, reps: int) -> dict:
-    """Alternating alone / busy blocks; medians of each and their ratio."""
-    alone, busy = [], []
+def measure(step, reps: int, threads: int) -> dict:
+    """Alternating blocks: alone, busy at ``threads``, busy at the free cores' count
+    (``adapt_threads``, what a run with no thread count given uses); medians and ratios."""
+    alone, busy, adapted, counts = [], [], [], []
     for _ in range(2):
         alone.append(median_ms(step, reps))
         proc = subprocess.Popen([sys.executable, "-c", BUSY])
         try:
             time.sleep(0.5)  # let the scheduler see it
             busy.append(median_ms(step, reps))
+            counts.append(adapt_threads())
+            adapted.append(median_ms(step, reps))
+            set_threads(threads)
         finally:
             proc.kill()
             proc.wait()
-    a, b = median(alone), median(busy)
-    return {"alone_ms": a, "busy_ms": b, "slowdown": b / a, "alone_runs": alone, "busy_runs": busy}
+    a, b, c = median(alone), median(busy), median(adapted)
+    return {
+        "alone_ms": a, "busy_ms": b, "slowdown": b / a,
+        "busy_adapted_ms": c, "slowdown_adapted": c / a, "adapted_threads": counts,
+        "alone_runs": alone, "busy_runs": busy, "busy_adapted_runs": adapted,
+    }  # fmt: skip
 
 
 def main() -> None:
@@ -118,11 +129,13 @@ def main() -> None:
             for name, step in steps.items():
                 step()  # warm up at this chunk size
                 reps = args.render_reps if name.startswith("render") else args.joint_reps
-                r = measure(step, reps)
+                r = measure(step, reps, args.threads)
                 rows.append({"figure": name, "chunksize": chunk, **r})
                 print(
                     f"[contention] {name}, chunksize {chunk}: alone {r['alone_ms']:.0f} ms, "
-                    f"busy {r['busy_ms']:.0f} ms, slowdown {r['slowdown']:.2f}x",
+                    f"busy {r['busy_ms']:.0f} ms, slowdown {r['slowdown']:.2f}x; adapted to "
+                    f"{r['adapted_threads']} threads {r['busy_adapted_ms']:.0f} ms, "
+                    f"{r['slowdown_adapted']:.2f}x",
                     flush=True,
                 )
         numba.set_parallel_chunksize(0)
@@ -145,13 +158,17 @@ def main() -> None:
         "",
         f"Command: `{command}`; float32 matmul {report['matmul_gflops'][0]:.0f} / "
         f"{report['matmul_gflops'][1]:.0f} GFLOP/s (start / end). Medians; alone and busy "
-        "blocks alternate twice. Losing one of two cores costs 2x at best.",
+        "blocks alternate twice. Losing one of two cores costs 2x at best. busy: the threads "
+        "asked for; adapted: as many threads as free cores (gsffs.threads.adapt_threads, what "
+        "a run with no thread count given does).",
         "",
-        "| figure | numba chunksize | alone ms | busy ms | slowdown |",
-        "| --- | --- | --- | --- | --- |",
+        "| figure | numba chunksize | alone ms | busy ms | slowdown | adapted threads | "
+        "busy adapted ms | slowdown adapted |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
         *[
             f"| {r['figure']} | {r['chunksize']} | {r['alone_ms']:.0f} | {r['busy_ms']:.0f} | "
-            f"{r['slowdown']:.2f}x |"
+            f"{r['slowdown']:.2f}x | {'/'.join(map(str, r['adapted_threads']))} | "
+            f"{r['busy_adapted_ms']:.0f} | {r['slowdown_adapted']:.2f}x |"
             for r in rows
         ],
         "",

@@ -11,6 +11,11 @@ from pathlib import Path
 
 import pytest
 
+# A fixed thread count (the default one) turns off gsffs's adaptation to the free cores
+# (gsffs.threads.adapt_threads): tests that compare two runs bit for bit must not see the
+# count change with the machine's load between them.
+os.environ.setdefault("OMP_NUM_THREADS", str(len(os.sched_getaffinity(0))))
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("GSFFS_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
 

@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 SNIPPET = """
 import numba, numpy as np
 {first}
@@ -58,3 +60,24 @@ def test_torch_threads_spin_briefly_unless_the_user_chose():
     assert _spincount("import gsffs", GOMP_SPINCOUNT="50") == "50"
     assert _spincount("import gsffs", OMP_WAIT_POLICY="ACTIVE") == "None"
     assert _spincount("import torch, gsffs") == "None"  # too late: libgomp has read it
+
+
+def test_free_cores_sees_a_busy_process_beside():
+    """With one process spinning on a core beside it, the thread count adapted to the free
+    cores is one less than the usable cores (a 2-core machine: one thread)."""
+    import time
+
+    from gsffs.threads import free_cores, usable_cores
+
+    if usable_cores() < 2:
+        pytest.skip("needs 2 usable cores")
+    idle = free_cores(0.3)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        loaded = free_cores(0.5)
+    finally:
+        busy.kill()
+        busy.wait()
+    assert loaded <= usable_cores() - 1
+    assert loaded < idle or idle < usable_cores()  # unless the machine was already loaded

@@ -29,7 +29,7 @@ from gsffs.localize.refine import (
 )
 from gsffs.localize.retrieval import gem_pool, thumbnail_descriptor, top_k
 from gsffs.model.scene_file import PrivateScene, SceneModel, load_model
-from gsffs.threads import set_threads
+from gsffs.threads import adapt_threads, set_threads, user_set_threads
 
 
 class Localizer:
@@ -255,7 +255,10 @@ def localize_queries(
             )
 
     if workers <= 1:
+        adapt = localizer.n_threads is None and not user_set_threads()
         for k, i in enumerate(queries, 1):
+            if adapt:  # no thread count given: as many as there are free cores
+                adapt_threads()
 
             def on_step(level: str, step: int, loss: float, _i=i, _k=k) -> None:
                 if progress and step % 10 == 0:

@@ -65,7 +65,7 @@ class TrainConfig:
     checkpoint_interval: int = 1_000
     preview_interval: int = 1_000
     log_interval: int = 10
-    n_threads: int = 0  # 0 = all cores
+    n_threads: int = 0  # 0 = the free cores, re-measured as the run goes (threads.adapt_threads)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
 

@@ -41,7 +41,7 @@ from gsffs.model.feature_field import FeatureField
 from gsffs.model.filter3d import compute_3d_filter
 from gsffs.model.gaussians import GaussianModel
 from gsffs.render import rasterize
-from gsffs.threads import set_threads
+from gsffs.threads import adapt_threads, set_threads, user_set_threads
 from gsffs.train.config import TrainConfig
 from gsffs.train.features import JointStep, Rendered
 from gsffs.train.losses import (
@@ -54,6 +54,8 @@ from gsffs.train.losses import (
 from gsffs.train.sparse_adam import SparsePlaneAdam
 
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before the run stops
+# With no thread count given, the count follows the free cores, re-measured this often.
+ADAPT_THREADS_INTERVAL = 100
 
 
 class TrainingError(RuntimeError):
@@ -547,13 +549,17 @@ class Trainer:
         metrics_path = self.run_dir / "metrics.jsonl"
         bar = tqdm(total=until, initial=start, disable=not progress, desc="train", unit="it")
         last: dict[str, float] = {}
+        adapt = self.cfg.n_threads <= 0 and not user_set_threads()
         try:
             while self.iteration < until:
+                if adapt and self.iteration % ADAPT_THREADS_INTERVAL == 0:
+                    adapt_threads()
                 terms = self.step()
                 last = terms
                 it = self.iteration
                 if it % self.cfg.log_interval == 0 or it == until:
                     record = {"iteration": it, "gaussians": len(self.model), **terms}
+                    record["threads"] = torch.get_num_threads()
                     record["elapsed_s"] = time.perf_counter() - t0
                     with open(metrics_path, "a") as f:
                         f.write(json.dumps(record) + "\n")
