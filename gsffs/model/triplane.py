@@ -568,24 +568,34 @@ class TriplaneField(torch.nn.Module):
             return means.new_zeros(0, self.dim)
         return _unpermute(torch.cat(outs, 0), order)
 
-    def _kernel_uv(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
-        """Sample positions [N, 3, 25, 2] (normalised (column, row) per plane) of the 5x5
-        kernel grids (differentiable in means and covariances)."""
+    def _plane_frames(
+        self, means: torch.Tensor, cov: torch.Tensor
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per plane (center [N, 2], kernel axes A [N, 2, 2]) in normalised plane coordinates:
+        the 5x5 grid's tap k sits at center + A @ offset_k (differentiable)."""
         dtype = self.planes.dtype
         h = self.box_half_size.to(dtype)
         m_n = self.normalize(means.to(dtype))
         cov_n = cov.to(dtype) / (h[:, None] * h[None, :])  # diag(1/h) S diag(1/h)
-        offsets = _KERNEL_OFFSETS.to(dtype=dtype, device=m_n.device)  # [25, 2]
-        uvs = []
+        out = []
         for i, j in PLANE_AXES:
             sxx, sxy, syy = cov_n[:, i, i], cov_n[:, i, j], cov_n[:, j, j]
             if self.axes == "principal":
                 a = _principal_axes(sxx, sxy, syy, eps=1e-6)
             else:
                 a = _sqrtm_axes(sxx, sxy, syy)
-            center = torch.stack([m_n[:, i], m_n[:, j]], -1)  # [N, 2]
-            # point_k = center + A @ offset_k  -> [N, 25, 2]
-            uvs.append(center[:, None, :] + torch.einsum("nij,kj->nki", a, offsets))
+            out.append((torch.stack([m_n[:, i], m_n[:, j]], -1), a))
+        return out
+
+    def _kernel_uv(self, means: torch.Tensor, cov: torch.Tensor) -> torch.Tensor:
+        """Sample positions [N, 3, 25, 2] (normalised (column, row) per plane) of the 5x5
+        kernel grids (differentiable in means and covariances)."""
+        offsets = _KERNEL_OFFSETS.to(dtype=self.planes.dtype, device=means.device)  # [25, 2]
+        # point_k = center + A @ offset_k  -> [N, 25, 2] per plane
+        uvs = [
+            center[:, None, :] + torch.einsum("nij,kj->nki", a, offsets)
+            for center, a in self._plane_frames(means, cov)
+        ]
         return torch.stack(uvs, 1)
 
     def kernel_frames(
@@ -609,17 +619,10 @@ class TriplaneField(torch.nn.Module):
             raise ValueError(f"mode must be 'kernel' or 'center', got {mode!r}")
         if isinstance(cov, (tuple, list)):
             cov = _covariance(*cov)
-        h = self.box_half_size.to(dtype)
-        cov_n = cov.to(dtype) / (h[:, None] * h[None, :])
-        per_plane = []
-        for i, j in PLANE_AXES:
-            sxx, sxy, syy = cov_n[:, i, i], cov_n[:, i, j], cov_n[:, j, j]
-            if self.axes == "principal":
-                a = _principal_axes(sxx, sxy, syy, eps=1e-6)
-            else:
-                a = _sqrtm_axes(sxx, sxy, syy)
-            center = torch.stack([m_n[:, i], m_n[:, j]], -1)
-            per_plane.append(torch.cat([center, a.reshape(-1, 4)], -1))  # [N, 6]
+        per_plane = [
+            torch.cat([center, a.reshape(-1, 4)], -1)  # [N, 6]
+            for center, a in self._plane_frames(means, cov)
+        ]
         offsets = _KERNEL_OFFSETS.to(dtype)
         return torch.stack(per_plane, 1), offsets, _KERNEL_WEIGHTS.to(dtype)
 

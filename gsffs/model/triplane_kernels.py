@@ -196,32 +196,30 @@ def _spread2(q, bits):
 
 
 @njit(parallel=True, cache=True)
-def plane_orders(uv, bits, resolution, n_bands):
-    """Per plane, the items in 2D Morton order of their mean sample position ([3, N]), and
-    row-band edges [3, n_bands + 1] that split those positions into bands of ~equal count.
+def center_orders(centers, bits, resolutions, n_bands):
+    """Per plane, the items in 2D Morton order of their center (``centers`` [N, 3, 2], float64,
+    in plane coordinates [-1, 1]): orders [3, N]; and per resolution row-band edges
+    [L, 3, n_bands + 1] that split those centers into bands of ~equal count.
 
     A 3D order of the Gaussians only keeps the three projections partly local (items with
     the same (x, y) but different z lie far apart in it); one 2D order per plane keeps each
     plane's reads and writes local. Counting sort over 4^bits cells (stable: within a cell
-    the input order), positions clamped onto the plane, NaN to the center cell.
+    the input order), centers clamped onto the plane, NaN to the center cell.
     """
-    n = uv.shape[0]
-    n_k = uv.shape[2]
+    n = centers.shape[0]
     top = (1 << bits) - 1
     half = 0.5 * (top + 1)
     n_cells = 1 << (2 * bits)
+    n_res = resolutions.shape[0]
     orders = np.empty((3, n), dtype=np.int64)
-    edges = np.empty((3, n_bands + 1), dtype=np.int64)
+    edges = np.empty((n_res, 3, n_bands + 1), dtype=np.int64)
     for p in prange(3):
         keys = np.empty(n, dtype=np.int64)
         start = np.zeros(n_cells + 1, dtype=np.int64)
         for i in range(n):
             key = 0
             for a in range(2):
-                c = 0.0
-                for k in range(n_k):
-                    c += uv[i, p, k, a]
-                c /= n_k
+                c = centers[i, p, a]
                 if not (c == c):
                     c = 0.0
                 c = min(max(c, -1.0), 1.0)
@@ -243,14 +241,44 @@ def plane_orders(uv, bits, resolution, n_bands):
             rows[q + 1] += 1
         for c in range(top + 1):
             rows[c + 1] += rows[c]
-        edges[p, 0] = 0
-        c = 0
-        for b in range(1, n_bands):
-            while rows[c + 1] * n_bands < b * n:
-                c += 1
-            edges[p, b] = max(edges[p, b - 1], min(resolution, (c * resolution) >> bits))
-        edges[p, n_bands] = resolution
+        for li in range(n_res):
+            resolution = resolutions[li]
+            edges[li, p, 0] = 0
+            c = 0
+            for b in range(1, n_bands):
+                while rows[c + 1] * n_bands < b * n:
+                    c += 1
+                edges[li, p, b] = max(
+                    edges[li, p, b - 1], min(resolution, (c * resolution) >> bits)
+                )
+            edges[li, p, n_bands] = resolution
     return orders, edges
+
+
+@njit(parallel=True, cache=True)
+def tap_centers(uv):
+    """The mean sample position of each item on each plane: [N, 3, 2] float64 from uv
+    [N, 3, K, 2]."""
+    n = uv.shape[0]
+    n_k = uv.shape[2]
+    out = np.empty((n, 3, 2), dtype=np.float64)
+    for i in prange(n):
+        for p in range(3):
+            for a in range(2):
+                c = 0.0
+                for k in range(n_k):
+                    c += uv[i, p, k, a]
+                out[i, p, a] = c / n_k
+    return out
+
+
+def plane_orders(uv: np.ndarray, bits: int, resolution: int, n_bands: int):
+    """:func:`center_orders` of the items' mean sample positions at one resolution:
+    (orders [3, N], edges [3, n_bands + 1])."""
+    orders, edges = center_orders(
+        tap_centers(uv), bits, np.array([resolution], dtype=np.int64), n_bands
+    )
+    return orders, edges[0]
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)
@@ -328,57 +356,11 @@ def _tap(frames, i, p, o0, o1):
     return u, v
 
 
-@njit(parallel=True, cache=True)
-def frame_orders(frames, bits, resolutions, n_bands):
-    """Per plane the items in 2D Morton order of their kernel center ([3, N]), and per
-    resolution row-band edges [L, 3, n_bands + 1] (see :func:`plane_orders`; the levels of a
-    feature field share the positions, so they share the order too)."""
-    n = frames.shape[0]
-    top = (1 << bits) - 1
-    half = 0.5 * (top + 1)
-    n_cells = 1 << (2 * bits)
-    n_res = resolutions.shape[0]
-    orders = np.empty((3, n), dtype=np.int64)
-    edges = np.empty((n_res, 3, n_bands + 1), dtype=np.int64)
-    for p in prange(3):
-        keys = np.empty(n, dtype=np.int64)
-        start = np.zeros(n_cells + 1, dtype=np.int64)
-        for i in range(n):
-            key = 0
-            for a in range(2):
-                c = float(frames[i, p, a])
-                if not (c == c):
-                    c = 0.0
-                c = min(max(c, -1.0), 1.0)
-                q = min(int((c + 1.0) * half), top)
-                key |= _spread2(q, bits) << a
-            keys[i] = key
-            start[key + 1] += 1
-        for c in range(n_cells):
-            start[c + 1] += start[c]
-        for i in range(n):
-            orders[p, start[keys[i]]] = i
-            start[keys[i]] += 1
-        rows = np.zeros(top + 2, dtype=np.int64)
-        for i in range(n):
-            q = 0
-            for b in range(bits):
-                q |= ((keys[i] >> (2 * b + 1)) & 1) << b
-            rows[q + 1] += 1
-        for c in range(top + 1):
-            rows[c + 1] += rows[c]
-        for li in range(n_res):
-            resolution = resolutions[li]
-            edges[li, p, 0] = 0
-            c = 0
-            for b in range(1, n_bands):
-                while rows[c + 1] * n_bands < b * n:
-                    c += 1
-                edges[li, p, b] = max(
-                    edges[li, p, b - 1], min(resolution, (c * resolution) >> bits)
-                )
-            edges[li, p, n_bands] = resolution
-    return orders, edges
+def frame_orders(frames: np.ndarray, bits: int, resolutions: np.ndarray, n_bands: int):
+    """:func:`center_orders` of the kernel centers (``frames[:, :, :2]``): the levels of a
+    feature field share the positions, so they share the order too."""
+    centers = np.ascontiguousarray(frames[:, :, :2], dtype=np.float64)
+    return center_orders(centers, bits, np.asarray(resolutions, dtype=np.int64), n_bands)
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)
