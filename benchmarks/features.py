@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -151,7 +152,8 @@ def main() -> int:
         print(proc.stdout)
         raise SystemExit(f"the joint run failed (exit {proc.returncode})")
     report = {
-        "data": args.data,
+        "data": os.path.relpath(args.data, ROOT),  # as the repository sees it
+        "command": " ".join(["python", "benchmarks/features.py", *sys.argv[1:]]),
         "downscale": args.downscale,
         "init": args.init,
         "profile": "cpu",

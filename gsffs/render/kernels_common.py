@@ -10,7 +10,8 @@ module holds what the two share:
 * the channel stage: a pixel blends a Gaussian's whole channel vector with one weight, so
   per tile the channels are matrix products (``np.dot``, BLAS) of the entries' weights over
   the tile's pixels and the entries' channel rows (:func:`gather_rows`,
-  :func:`blend_channels`, :func:`write_channel_grads`);
+  :func:`add_blended_channels`, :func:`write_channel_grads`), block by block of
+  ``BLOCK`` entries;
 * :func:`fexp`: exp for the kernels, a float32 polynomial (numba has no SVML here, so
   ``math.exp`` does not vectorise) and ``math.exp`` in float64 (used by gradcheck);
 * the per-entry gradients: a backward kernel writes, per intersection entry (each entry
@@ -69,12 +70,17 @@ def gather_rows(table, ids, n):
     return rows
 
 
+# Entries per block of the channel products: the weight and product buffers of a tile are
+# [BLOCK, pixels], whatever the length of its list (a dense scene lists thousands of entries
+# per tile; buffers that size cost more in page faults than the products save).
+BLOCK = 64
+
+
 @njit(inline="always")
-def blend_channels(weights, gids, n_used, colors, n_pix):
-    """[n_pix, C] sum over the tile's used entries e of weights[e, p] * colors[gids[e]]."""
-    if n_used == 0:
-        return np.zeros((n_pix, colors.shape[1]), colors.dtype)
-    return np.dot(weights[:n_used].T, gather_rows(colors, gids, n_used)[:n_used])
+def add_blended_channels(acc, weights, gids, n_used, colors):
+    """acc [n_pix, C] += sum over the block's used entries e of weights[e, p] * colors[gids[e]]."""
+    if n_used > 0:
+        acc += np.dot(weights[:n_used].T, gather_rows(colors, gids, n_used)[:n_used])
 
 
 @njit(inline="always")

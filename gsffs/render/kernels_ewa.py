@@ -40,7 +40,8 @@ import numpy as np
 from numba import njit, prange
 
 from gsffs.render.kernels_common import (
-    blend_channels,
+    BLOCK,
+    add_blended_channels,
     composite,
     fexp,
     gather_rows,
@@ -148,9 +149,11 @@ def forward_kernel(
         active = np.empty(n_pix, dtype)  # 1 until the pixel terminates, then 0
         last = np.zeros(n_pix, np.int32)
         median = np.empty(n_pix, np.int32)
-        # Row e: the weights T alpha of the e-th entry that can reach a pixel (gid in gids[e]).
-        weights = np.empty((max(end - start, 1), n_pix), dtype)
-        gids = np.empty(max(end - start, 1), np.int32)
+        # Row e: the weights T alpha of the block's e-th entry that can reach a pixel (gid in
+        # gids[e]); blended into acc when the block is full.
+        weights = np.empty((BLOCK, n_pix), dtype)
+        gids = np.empty(BLOCK, np.int32)
+        acc = np.zeros((n_pix, n_ch), dtype)
         for p in range(n_pix):
             ly = p // tw
             px[p] = x0 + p - ly * tw  # int -> dtype on store, then the +0.5 in dtype
@@ -193,11 +196,13 @@ def forward_kernel(
                 last[p] = jj if blend else last[p]
                 active[p] = zero if term else active[p]
                 n_term += one if term else zero
+            if n_used == BLOCK:
+                add_blended_channels(acc, weights, gids, n_used, colors)
+                n_used = 0
             n_active -= int(n_term)
             if n_active == 0:
                 break
-
-        acc = blend_channels(weights, gids, n_used, colors, n_pix)  # [pixels, channels]
+        add_blended_channels(acc, weights, gids, n_used, colors)
         for p in range(n_pix):
             ly = p // tw
             y = y0 + ly
@@ -318,11 +323,14 @@ def backward_kernel(
         for i in range(n_cand):
             cand_ids[i] = flatten_ids[start + cand[i]]
         d_act = dout[:n_act]
-        col_dot = np.dot(gather_rows(colors, cand_ids, n_cand), d_act.T)  # colour . dL/drender
-        weights = np.empty((n_cand, n_act), dtype)  # rows of the entries that blend
-        used = np.empty(n_cand, np.int64)
+        weights = np.empty((BLOCK, n_act), dtype)  # rows of the block's entries that blend
+        used = np.empty(BLOCK, np.int64)
         n_used = 0
+        col_dot = np.empty((1, n_act), dtype)
         for i in range(n_cand):
+            if i % BLOCK == 0:  # colour . dL/drender of the next block of entries
+                n_b = min(BLOCK, n_cand - i)
+                col_dot = np.dot(gather_rows(colors, cand_ids[i : i + n_b], n_b), d_act.T)
             e = cand[i]
             j = start + e
             gid = cand_ids[i]
@@ -333,7 +341,7 @@ def backward_kernel(
             cc = conics[gid, 2]
             op = opacities[gid]
             weight = weights[n_used]
-            cd_e = col_dot[i]
+            cd_e = col_dot[i % BLOCK]
             alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             g_mx = zero
             g_my = zero
@@ -365,15 +373,16 @@ def backward_kernel(
                 g_c -= dv * half * dy * dy
                 rest[p] = behind
                 trans[p] = t_before * one_m
-            if alpha_sum == zero:
-                continue
-            used[n_used] = j
-            n_used += 1
-            out_written[j] = 1
-            out_entry_grads[j, 0] = g_mx
-            out_entry_grads[j, 1] = g_my
-            out_entry_grads[j, 2] = g_a
-            out_entry_grads[j, 3] = g_b
-            out_entry_grads[j, 4] = g_c
-            out_entry_grads[j, 5] = g_o
-        write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, d_act)
+            if alpha_sum != zero:
+                used[n_used] = j
+                n_used += 1
+                out_written[j] = 1
+                out_entry_grads[j, 0] = g_mx
+                out_entry_grads[j, 1] = g_my
+                out_entry_grads[j, 2] = g_a
+                out_entry_grads[j, 3] = g_b
+                out_entry_grads[j, 4] = g_c
+                out_entry_grads[j, 5] = g_o
+            if (i + 1) % BLOCK == 0 or i + 1 == n_cand:  # the block's dL/dcolour
+                write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, d_act)
+                n_used = 0

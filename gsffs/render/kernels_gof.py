@@ -3,7 +3,7 @@
 Same layout as the EWA kernels (``kernels_ewa``, scaffolding in ``kernels_common``,
 docs/method.md §5): ``prange`` over tiles, the tile's front-to-back list outer, its pixels
 inner and branch-free so LLVM vectorises them, the C channels as per-tile matrix products
-(``kernels_common.blend_channels`` / ``write_channel_grads``, and ``colours @ dL/drender^T``
+(``kernels_common.add_blended_channels`` / ``write_channel_grads``, and ``colours @ dL/drender^T``
 before the backward walk); per pixel the forward keeps the final transmittance and the
 count of entries up to its last blended Gaussian, and the backward walks back to front from
 there, recomputing alpha with the one inlined helper :func:`_ray_eval` and the
@@ -46,7 +46,8 @@ import numpy as np
 from numba import njit, prange
 
 from gsffs.render.kernels_common import (
-    blend_channels,
+    BLOCK,
+    add_blended_channels,
     composite,
     fexp,
     gather_rows,
@@ -225,10 +226,12 @@ def forward_kernel(
         ry_lo, ry_hi = float(rays_y[y0]), float(rays_y[y0 + th - 1])
         trans = np.full(n_pix, one, dtype)
         active = np.full(n_pix, one, dtype)  # 1 until the pixel terminates, then 0
-        # Row e: the weights T alpha of the e-th entry that can reach a pixel (gid in gids[e]).
-        weights = np.empty((max(end - start, 1), n_pix), dtype)
-        gids = np.empty(max(end - start, 1), np.int32)
+        # Row e: the weights T alpha of the block's e-th entry that can reach a pixel (gid in
+        # gids[e]); blended into acc when the block is full.
+        weights = np.empty((BLOCK, n_pix), dtype)
+        gids = np.empty(BLOCK, np.int32)
         n_used = 0
+        acc = np.zeros((n_pix, n_ch), dtype)
         last = np.zeros(n_pix, np.int32)
         med_pos = np.zeros(n_pix, np.int32)
         med_id = np.full(n_pix, -1, np.int32)
@@ -302,11 +305,14 @@ def forward_kernel(
                 dist1[p] = d1p + m * w
                 dist2[p] = d2p + m * m * w
             pairs += n_active
+            if n_used == BLOCK:
+                add_blended_channels(acc, weights, gids, n_used, colors)
+                n_used = 0
             n_active -= int(n_term)
             if n_active == 0:
                 break
+        add_blended_channels(acc, weights, gids, n_used, colors)
 
-        acc = blend_channels(weights, gids, n_used, colors, n_pix)  # [pixels, channels]
         for p in range(n_pix):
             ly = p // tw
             y = y0 + ly
@@ -433,12 +439,18 @@ def backward_kernel(
         if max_last == 0:
             continue
 
-        cols = gather_rows(colors, flatten_ids[start : start + max_last], max_last)
-        col_dot = np.dot(cols, dout.T)  # [entries, pixels]: colour . dL/drender
-        weights = np.empty((max_last, n_pix), dtype)  # rows of the entries that blend
-        used = np.empty(max_last, np.int64)
+        weights = np.empty((BLOCK, n_pix), dtype)  # rows of the block's entries that blend
+        used = np.empty(BLOCK, np.int64)
         n_used = 0
+        col_dot = np.empty((1, n_pix), dtype)
+        lo = max_last  # the first entry of the current block (none yet)
         for jl in range(max_last - 1, -1, -1):
+            if jl < lo:  # the next block, back to front: the last one's dL/dcolour first
+                write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)
+                n_used = 0
+                lo = max(0, jl + 1 - BLOCK)
+                ids = flatten_ids[start + lo : start + jl + 1]
+                col_dot = np.dot(gather_rows(colors, ids, jl + 1 - lo), dout.T)
             j = start + jl
             gid = flatten_ids[j]
             if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
@@ -446,7 +458,7 @@ def backward_kernel(
             g = _load(geom, gid)
             op = opacities[gid]
             weight = weights[n_used]
-            gc_e = col_dot[jl]
+            gc_e = col_dot[jl - lo]
             alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W
             k00 = k01 = k10 = k11 = k20 = k21 = zero  # K
