@@ -244,6 +244,18 @@ def benchmark(args: argparse.Namespace) -> dict:
         secs = sum(r["seconds"] for r in recs) / n
         statuses = [r["status"] for r in recs]
         extra = {"model": str(model_path), "num_ok": statuses.count("ok")}
+        # Objective evaluations (renders with backward) per query and their cost, per level.
+        per_level: dict[str, list] = {}
+        for r in recs:
+            for lv in r["levels"]:
+                per_level.setdefault(lv["level"], []).append((lv["steps"], lv["ms_per_step"]))
+        extra["evaluations_per_query"] = {
+            lv: sum(s for s, _ in v) / n for lv, v in per_level.items()
+        }
+        extra["ms_per_evaluation"] = {
+            lv: sum(s * ms for s, ms in v) / max(1, sum(s for s, _ in v))
+            for lv, v in per_level.items()
+        }
         record(name, poses, f"poses_{mode}.txt", secs, wall, size, extra)
 
     scfg = StructureConfig()
