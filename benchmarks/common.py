@@ -52,12 +52,14 @@ def open_trained_run(args: argparse.Namespace):
     return load_scene(args.data, downscale=args.downscale), load_model(args.run)
 
 
-def write_report(json_path: str | Path, report: dict, table: str) -> None:
+def write_report(json_path: str | Path | None, report: dict, table: str) -> None:
     """Print the markdown table and write the report as JSON with the table beside it (.md),
-    both atomically."""
+    both atomically; with no ``json_path``, only print."""
     from gsffs.atomic import write_json_atomic, write_text_atomic
 
     print(table)
+    if json_path is None:
+        return
     json_path = Path(json_path)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(json_path, report)

@@ -174,10 +174,7 @@ def main() -> None:
         "",
     ]
     table = "\n".join(lines)
-    if args.json is None:
-        print(table)
-    else:
-        write_report(args.json, report, table)
+    write_report(args.json, report, table)
 
 
 if __name__ == "__main__":

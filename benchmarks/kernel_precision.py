@@ -67,10 +67,7 @@ def main() -> None:
         ]
     )
     report = {"command": command, "scenes": SCENES, "max_relative_error": worst}
-    if args.json is None:
-        print(table)
-    else:
-        write_report(args.json, report, table)
+    write_report(args.json, report, table)
 
 
 if __name__ == "__main__":

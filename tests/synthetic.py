@@ -10,8 +10,10 @@ import numpy as np
 import torch
 from PIL import Image
 
+from gsffs.configs import apply_overrides
 from gsffs.geometry import matrix_to_quat_wxyz
 from gsffs.render import rasterize
+from gsffs.train.config import TRAIN_PROFILES, TrainConfig
 
 
 def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -172,3 +174,31 @@ def perturbed_trials(localizer, scene, deg: float = 5.0, shift: float = 0.08) ->
             }
         )
     return trials
+
+
+def small_joint_config(
+    geometry: int, total: int, densify_every: int, regularize_from: int, **extra
+) -> TrainConfig:
+    """The cpu profile shrunk for the tests of the joint phase: ``geometry`` GoF iterations
+    densifying every ``densify_every`` from that iteration on, GoF regularisers from
+    ``regularize_from``, ``total`` iterations in all, tiny triplanes and few classes, one
+    thread, no previews; ``extra`` overrides any field (dotted keys)."""
+    base = {
+        "geometry.iterations": geometry,
+        "total_iterations": total,
+        "geometry.downscale_until": 10,
+        "geometry.densify_from": densify_every,
+        "geometry.densify_interval": densify_every,
+        "geometry.densify_interval_late": densify_every,
+        "geometry.densify_until": geometry,
+        "geometry.render_mode": "gof",
+        "geometry.regularize_from": regularize_from,
+        "preview_interval": 0,
+        "checkpoint_interval": 1000,
+        "n_threads": 1,
+        "features.coarse_resolution": 16,
+        "features.fine_resolution": 32,
+        "features.num_classes": 6,
+        "features.num_pairs": 128,
+    }
+    return apply_overrides(TRAIN_PROFILES["cpu"], {**base, **extra})

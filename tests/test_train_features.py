@@ -8,39 +8,19 @@ import shutil
 
 import pytest
 import torch
-from synthetic import make_scene
+from synthetic import make_scene, small_joint_config
 
 from gsffs.audit.storage import audit_private_file
-from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.model.scene_file import PrivateScene, SceneModel, export_private, load_model
 from gsffs.render import rasterize
-from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
 GEOMETRY = 40
 
 
 def _cfg(total: int, **extra):
-    base = {
-        "geometry.iterations": GEOMETRY,
-        "total_iterations": total,
-        "geometry.downscale_until": 10,
-        "geometry.densify_from": 20,
-        "geometry.densify_interval": 20,
-        "geometry.densify_interval_late": 20,
-        "geometry.densify_until": GEOMETRY,
-        "geometry.render_mode": "gof",
-        "geometry.regularize_from": 30,
-        "preview_interval": 0,
-        "checkpoint_interval": 1000,
-        "n_threads": 1,
-        "features.coarse_resolution": 16,
-        "features.fine_resolution": 32,
-        "features.num_classes": 6,
-        "features.num_pairs": 128,
-    }
-    return apply_overrides(TRAIN_PROFILES["cpu"], {**base, **extra})
+    return small_joint_config(GEOMETRY, total, 20, 30, **extra)
 
 
 @pytest.fixture(scope="module")

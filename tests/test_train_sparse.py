@@ -16,12 +16,10 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from synthetic import make_scene
+from synthetic import make_scene, small_joint_config
 
-from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.model.triplane import SampleOrder, SceneBox, TriplaneField, dilate_texels
-from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.sparse_adam import SparsePlaneAdam
 from gsffs.train.trainer import Trainer
 
@@ -29,25 +27,7 @@ GEOMETRY = 30
 
 
 def _cfg(total: int, **extra):
-    base = {
-        "geometry.iterations": GEOMETRY,
-        "total_iterations": total,
-        "geometry.downscale_until": 10,
-        "geometry.densify_from": 10,
-        "geometry.densify_interval": 10,
-        "geometry.densify_interval_late": 10,
-        "geometry.densify_until": GEOMETRY,
-        "geometry.render_mode": "gof",
-        "geometry.regularize_from": 20,
-        "preview_interval": 0,
-        "checkpoint_interval": 1000,
-        "n_threads": 1,
-        "features.coarse_resolution": 16,
-        "features.fine_resolution": 32,
-        "features.num_classes": 6,
-        "features.num_pairs": 128,
-    }
-    return apply_overrides(TRAIN_PROFILES["cpu"], {**base, **extra})
+    return small_joint_config(GEOMETRY, total, 10, 20, **extra)
 
 
 @pytest.fixture(scope="module")
