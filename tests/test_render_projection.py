@@ -228,3 +228,60 @@ def test_binning_empty():
     )
     offsets, flat = bins.tile_offsets, bins.flatten_ids
     assert offsets.tolist() == [0] * (3 * 2 + 1) and flat.numel() == 0
+
+
+def test_opacity_bounded_binning_drops_only_entries_that_cannot_blend():
+    """With conics and opacities, a tile is dropped from a Gaussian's box only if none of its
+    pixels can pass the 1/255 alpha cut; the kept lists are the full ones, filtered in order;
+    and the render and its gradients are those of the full lists."""
+    width, height, tile = 53, 41, 8
+    g = torch.Generator().manual_seed(3)
+    n = 300
+    means = torch.cat(
+        [torch.rand(n, 2, generator=g) * 2 - 1, 2 + 4 * torch.rand(n, 1, generator=g)], 1
+    )
+    means[:, :2] *= means[:, 2:]
+    quats = torch.randn(n, 4, generator=g)
+    scales = 0.02 + 0.2 * torch.rand(n, 3, generator=g)
+    opac = torch.rand(n, generator=g) ** 3  # many faint Gaussians, some below 1/255
+    cam = (40.0, 40.0, 26.0, 21.0, width, height)
+    proj = project_gaussians(means, quats, scales, opac, torch.eye(4), *cam)
+    full = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile)
+    tight = bin_gaussians(
+        proj.means2d, proj.radii, proj.depths, width, height, tile,
+        conics=proj.conics, opacities=proj.opacities,
+    )  # fmt: skip
+    assert 0 < tight.n_intersections < full.n_intersections
+    tiles_x = full.tiles_x
+    for t in range(full.n_tiles):
+        a = full.flatten_ids[full.tile_offsets[t] : full.tile_offsets[t + 1]].tolist()
+        b = tight.flatten_ids[tight.tile_offsets[t] : tight.tile_offsets[t + 1]].tolist()
+        kept = set(b)
+        assert [i for i in a if i in kept] == b  # a filtered, order kept
+        ty, tx = divmod(t, tiles_x)
+        ys, xs = torch.meshgrid(
+            torch.arange(ty * tile, min(ty * tile + tile, height), dtype=torch.float64) + 0.5,
+            torch.arange(tx * tile, min(tx * tile + tile, width), dtype=torch.float64) + 0.5,
+            indexing="ij",
+        )
+        for i in set(a) - kept:
+            (mx, my), (ca, cb, cc) = proj.means2d[i].double(), proj.conics[i].double()
+            dx, dy = xs - mx, ys - my
+            sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+            alpha = proj.opacities[i].double() * torch.exp(-sigma)
+            assert float(alpha.max()) < 1.0 / 255.0, (t, i)
+    from gsffs.render.ewa import rasterize_to_pixels
+
+    colors = torch.rand(n, 5, generator=g)
+    w = torch.randn(height, width, 5, generator=g)
+    results = []
+    for bins in (full, tight):
+        leaves = [
+            x.detach().clone().requires_grad_(True)
+            for x in (proj.means2d, proj.conics, proj.opacities, colors)
+        ]
+        render, alpha, _ = rasterize_to_pixels(*leaves, bins)
+        ((render * w).sum() + alpha.sum()).backward()
+        results.append([render.detach(), alpha.detach()] + [x.grad for x in leaves])
+    for x, y in zip(*results, strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)

@@ -4,8 +4,13 @@ The result is one :class:`TileBins`, the tile lists every rasterize-to-pixels st
 
 A Gaussian covers the tiles of its 3-sigma square box (center +- radius), as gsplat's
 ``isect_tiles``: tiles [floor((m - r) / T), ceil((m + r) / T)) in x and y, clamped to the
-image. The sort is a counting sort in numba (two O(N + M) passes after one O(N log N)
-argsort of the depths): numpy's lexsort on (tile, depth) cost as much as the forward pass at
+image. Given the conics and opacities (the EWA mode), the box is intersected with the box
+of the ellipse where the Gaussian's alpha can pass the 1/255 cut. That is exact (an entry
+whose tile holds no pixel that can pass the cut adds nothing) and drops the tiles of faint
+Gaussians and of the box's corners.
+
+The sort is a counting sort in numba (two O(N + M) passes after one O(N log N) argsort of
+the depths): numpy's lexsort on (tile, depth) cost as much as the forward pass at
 30k Gaussians (docs/method.md §5).
 """
 
@@ -56,9 +61,34 @@ class TileBins(NamedTuple):
             )
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _alpha_extents(ca, cb, cc, op, alpha_min):  # pragma: no cover (jit)
+    """Half-extents (x, y) in pixels of the ellipse where opacity * exp(-sigma) >= alpha_min.
+
+    sigma = t with t = ln(opacity / alpha_min) bounds the pixels whose alpha passes the cut; on
+    it the largest |dx| is sqrt(2 t c / (ac - b^2)) and |dy| sqrt(2 t a / (ac - b^2)).
+    Computed in float64 with a 0.1% opacity slack and a 1-pixel margin (as the kernels' row
+    test), so no pixel outside can pass the kernels' float32 alpha test. (-1, -1) if alpha
+    never reaches the cut; (inf, inf) for a degenerate conic (no tightening).
+    """
+    v = 1.001 * np.float64(op) / alpha_min
+    if not v > 1.0:  # also catches NaN
+        return -1.0, -1.0
+    a = np.float64(ca)
+    c = np.float64(cc)
+    det = a * c - np.float64(cb) * np.float64(cb)
+    if not (det > 0.0 and a > 0.0 and c > 0.0):
+        return np.inf, np.inf
+    t2 = 2.0 * np.log(v) / det
+    return np.sqrt(t2 * c) + 1.0, np.sqrt(t2 * a) + 1.0
+
+
 @numba.njit(cache=True, nogil=True)
-def _tile_rects(means2d, radii, order, tile_size, tiles_x, tiles_y):  # pragma: no cover (jit)
+def _tile_rects(
+    means2d, radii, order, tile_size, tiles_x, tiles_y, conics, opacities, alpha_min
+):  # pragma: no cover (jit)
     n = order.shape[0]
+    tight = conics.shape[0] > 0
     rect = np.empty((n, 4), dtype=np.int32)  # x0, x1, y0, y1 (half-open)
     for k in range(n):
         g = order[k]
@@ -69,6 +99,18 @@ def _tile_rects(means2d, radii, order, tile_size, tiles_x, tiles_y):  # pragma: 
         x1 = int(np.ceil((mx + r) / tile_size))
         y0 = int(np.floor((my - r) / tile_size))
         y1 = int(np.ceil((my + r) / tile_size))
+        if tight:
+            ex, ey = _alpha_extents(
+                conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], alpha_min
+            )
+            if ex < 0.0:  # alpha never reaches the cut: no tile
+                x1 = x0
+            elif ex < np.inf:
+                # Pixel centers sit at +0.5; a pixel x can be reached if |x + 0.5 - mx| <= ex.
+                x0 = max(x0, int(np.floor((mx - 0.5 - ex) / tile_size)))
+                x1 = min(x1, int(np.floor((mx - 0.5 + ex) / tile_size)) + 1)
+                y0 = max(y0, int(np.floor((my - 0.5 - ey) / tile_size)))
+                y1 = min(y1, int(np.floor((my - 0.5 + ey) / tile_size)) + 1)
         rect[k, 0] = min(max(x0, 0), tiles_x)
         rect[k, 1] = min(max(x1, 0), tiles_x)
         rect[k, 2] = min(max(y0, 0), tiles_y)
@@ -112,10 +154,15 @@ def bin_gaussians(
     width: int,
     height: int,
     tile_size: int = 16,
+    conics: torch.Tensor | None = None,
+    opacities: torch.Tensor | None = None,
+    alpha_min: float = 1.0 / 255.0,
 ) -> TileBins:
     """Sort the (tile, Gaussian) intersections by tile, then depth (front to back).
 
-    Gaussians with radius 0 are skipped. Returns :class:`TileBins` with ``tile_offsets``
+    Gaussians with radius 0 are skipped. ``conics`` [N, 3] and ``opacities`` [N] (both or
+    neither) drop the tiles of a Gaussian's box where its EWA alpha cannot reach
+    ``alpha_min`` (see the module docstring). Returns :class:`TileBins` with ``tile_offsets``
     [n_tiles + 1] int64 and ``flatten_ids`` [M] int32 (CPU tensors). Depth ties keep index
     order, so the result is deterministic.
     """
@@ -129,7 +176,14 @@ def bin_gaussians(
     depth_np = depths.detach().cpu().numpy()
     order = vis[np.argsort(depth_np[vis], kind="stable")].astype(np.int64)
     means_np = np.ascontiguousarray(means2d.detach().cpu().numpy())
-    rect = _tile_rects(means_np, radii_np, order, tile_size, tiles_x, tiles_y)
+    if conics is not None and opacities is not None:
+        conics_np = np.ascontiguousarray(conics.detach().cpu().numpy())
+        opac_np = np.ascontiguousarray(opacities.detach().cpu().numpy())
+    else:
+        conics_np, opac_np = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+    rect = _tile_rects(
+        means_np, radii_np, order, tile_size, tiles_x, tiles_y, conics_np, opac_np, alpha_min
+    )
     offsets, flat = _counting_sort(order, rect, tiles_x, n_tiles)
     offsets_t, flat_t = torch.from_numpy(offsets), torch.from_numpy(flat)
     return TileBins(offsets_t, flat_t, int(width), int(height), int(tile_size))

@@ -31,6 +31,7 @@ from gsffs.render.gsplat_backend import rasterize_gsplat
 from gsffs.render.output import RenderOutput
 from gsffs.render.projection import apply_3d_filter, project_gaussians
 from gsffs.render.reference import (
+    ALPHA_MIN,
     GOF_NEAR,
     rasterize_gof_reference,
     rasterize_to_pixels_reference,
@@ -277,7 +278,12 @@ def rasterize(
     )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()  # densification reads the view-space gradient
-    bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
+    # Tiles where no pixel can pass the alpha cut are dropped from the lists (exact: such
+    # entries add nothing to the image or the gradients).
+    bins = bin_gaussians(
+        proj.means2d, proj.radii, proj.depths, width, height, tile_size,
+        conics=proj.conics, opacities=proj.opacities, alpha_min=ALPHA_MIN,
+    )  # fmt: skip
     n_ch = channels.shape[1]
     # Camera z as one extra channel gives the expected depth in the same pass.
     colors = torch.cat([channels, proj.depths[:, None]], 1)
