@@ -1,5 +1,8 @@
 """Atomic file writes: a temp file in the destination folder, then a rename, so a killed
-process never leaves a half-written file where a reader would find it."""
+process never leaves a half-written file where a reader would find it.
+
+Every file gsffs writes goes through :func:`atomic_open`: text, JSON, poses, model files,
+PNG images (:func:`write_png_atomic`) and figures (:func:`save_figure_atomic`)."""
 
 from __future__ import annotations
 
@@ -63,3 +66,38 @@ def _finite(x: object) -> object:
     if isinstance(x, (list, tuple)):
         return [_finite(v) for v in x]
     return x
+
+
+def png_bytes(img) -> bytes:
+    """A float image in [0, 1] ([H, W] or [H, W, 3]) or a uint8 one, encoded as PNG."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    arr = np.asarray(img)
+    if arr.dtype != np.uint8:
+        arr = (np.clip(arr, 0, 1) * 255 + 0.5).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def write_png_atomic(path: str | Path, img) -> None:
+    """Write ``img`` (see :func:`png_bytes`) as a PNG file, atomically."""
+    write_bytes_atomic(path, png_bytes(img))
+
+
+# Figure formats matplotlib's Agg backend writes, by file suffix.
+FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
+
+
+def save_figure_atomic(fig, path: str | Path, dpi: int = 100) -> None:
+    """Save a matplotlib figure in the format its suffix names (png, pdf, svg, jpg)."""
+    fmt = Path(path).suffix.lower().lstrip(".")
+    if fmt not in FIGURE_FORMATS:
+        from gsffs.errors import InputError
+
+        raise InputError(f"cannot write a figure as {fmt!r}: use one of {FIGURE_FORMATS}", path)
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="jpeg" if fmt == "jpg" else fmt, dpi=dpi)

@@ -14,6 +14,7 @@ import json
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from gsffs.errors import InputError
 
@@ -59,14 +60,102 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it stops like Ctrl-C (what is done is kept)."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+def _install_signal_handlers() -> None:
+    """Ctrl-C and SIGTERM stop the command cleanly (exit 130 / 143, no stack dump).
+
+    pycolmap installs glog's failure handler for SIGTERM when it is imported (it prints a
+    C++ stack trace and aborts), so it is imported first and its handler replaced.
+    """
+    import signal
+
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # pragma: no cover - a dependency; only its handler matters here
+        pass
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: parse ``argv`` and run the subcommand; returns the exit status."""
+    """Entry point: parse ``argv`` and run the subcommand; returns the exit status.
+
+    Bad input (InputError) and OS errors on the files named (a full disk, a folder made
+    read-only meanwhile) print one line and exit 2; Ctrl-C exits 130, SIGTERM 143.
+    """
     args = build_parser().parse_args(argv)
+    if threading_main():
+        _install_signal_handlers()
     try:
         return int(args._run(args) or 0)
     except InputError as e:
         print(f"gsffs {args.command}: error: {e}", file=sys.stderr)
         return EXIT_INPUT_ERROR
+    except OSError as e:
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"gsffs {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    except KeyboardInterrupt as e:
+        print(
+            f"gsffs {args.command}: {'terminated' if isinstance(e, Terminated) else 'interrupted'}"
+            "; files already written are complete",
+            file=sys.stderr,
+        )
+        return 143 if isinstance(e, Terminated) else 130
+
+
+def threading_main() -> bool:
+    """Signal handlers can only be set from the main thread (tests may call main elsewhere)."""
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+# ---- argument types ------------------------------------------------------------------------
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def full_model(path: str, command: str):
+    """The full scene model at ``path``; a private scene is refused in this command's words."""
+    from gsffs.model.scene_file import PrivateScene, load_model
+
+    model = load_model(path)
+    if isinstance(model, PrivateScene):
+        raise InputError(
+            f"this is a private scene (geometry and labels only): {command} needs the full "
+            "model (a run folder or its model/scene.safetensors)",
+            model.path,
+        )
+    return model
 
 
 # ---- scene-info --------------------------------------------------------------------------
@@ -88,7 +177,10 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="scene folder or file")
     _add_format_option(p)
     p.add_argument(
-        "--downscale", type=float, default=1.0, help="working resolution = native / F (default 1)"
+        "--downscale",
+        type=positive_float,
+        default=1.0,
+        help="working resolution = native / F (default 1)",
     )
 
 
@@ -186,7 +278,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
         metavar="RUN",
         help="with --stage features: the geometry run to start from",
     )
-    p.add_argument("--downscale", type=float, default=None, help="working resolution = native / F")
+    p.add_argument(
+        "--downscale", type=positive_float, default=None, help="working resolution = native / F"
+    )
     p.add_argument("--config", default=None, help="YAML file of config overrides")
     _add_set_option(p, "override one config field, e.g. --set geometry.iterations=500")
     p.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
@@ -210,9 +304,11 @@ def resolve_train_config(args: argparse.Namespace):
 @command("train", "train a scene's Gaussians from posed images (GoF style)", _train_arguments)
 def train(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
+    from gsffs.outputs import check_output_folder
     from gsffs.train.trainer import Trainer, TrainingError
 
     cfg = resolve_train_config(args)
+    check_output_folder(args.out, inputs=[args.data, args.init], what="run folder")
     scene = load_scene(args.data, format=args.format, downscale=cfg.image_downscale)
     trainer = Trainer(scene, cfg, args.out)
     until = cfg.geometry.iterations if args.stage == "geometry" else cfg.total_iterations
@@ -238,16 +334,17 @@ def _model_data_arguments(p: argparse.ArgumentParser) -> None:
     _add_format_option(p)
     p.add_argument("--split", default="query", help="which split (default: query)")
     p.add_argument(
-        "--downscale", type=float, default=None, help="working resolution (default: the model's)"
+        "--downscale",
+        type=positive_float,
+        default=None,
+        help="working resolution (default: the model's)",
     )
 
 
 def _load_model_and_scene(args: argparse.Namespace):
     from gsffs.data import load_scene
-    from gsffs.errors import InputError
-    from gsffs.model.scene_file import SceneModel
 
-    model = SceneModel.load(args.model)
+    model = full_model(args.model, f"gsffs {args.command}")
     downscale = model.downscale if args.downscale is None else args.downscale
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     indices = scene.split(args.split)
@@ -265,11 +362,13 @@ def _render_arguments(p: argparse.ArgumentParser) -> None:
     "render", "render RGB and depth images of a trained scene at a split's poses", _render_arguments
 )
 def render(args: argparse.Namespace) -> int:
+    from gsffs.outputs import check_output_folder
     from gsffs.train.nvs import render_split
 
+    check_output_folder(args.out, inputs=[args.model, args.data])
     model, scene, indices = _load_model_and_scene(args)
     written = render_split(model, scene, indices, args.out)
-    print(f"wrote {len(written)} images for {len(indices)} views to {args.out}")
+    print(f"wrote {len(set(written))} images for {len(indices)} views to {args.out}")
     return 0
 
 
@@ -316,27 +415,39 @@ def _evaluate_arguments(p: argparse.ArgumentParser) -> None:
     _evaluate_arguments,
 )
 def evaluate(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from gsffs.atomic import write_json_atomic
+    from gsffs.atomic import FIGURE_FORMATS, write_json_atomic
     from gsffs.data import load_scene
     from gsffs.errors import InputError
     from gsffs.geometry import read_poses
-    from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
+    from gsffs.localize.evaluate import (
+        evaluate_poses,
+        markdown_table,
+        match_names,
+        plot_cumulative,
+    )
+    from gsffs.outputs import check_output_file
 
+    inputs = [args.poses, args.data]
+    if args.json:
+        check_output_file(args.json, inputs, what="JSON report")
+    if args.plot:
+        check_output_file(args.plot, inputs, what="plot")
+        if Path(args.plot).suffix.lower().lstrip(".") not in FIGURE_FORMATS:
+            raise InputError(f"the plot's suffix names no format of {FIGURE_FORMATS}", args.plot)
     scene = load_scene(args.data, format=args.format)
     indices = scene.split(args.split)
     if not indices:
         raise InputError(f"the scene has no images in split {args.split!r}", args.data)
     gt = {scene.names[i]: scene.w2c[i] for i in indices}
-    est = read_poses(args.poses)
+    est, notes = match_names(read_poses(args.poses), list(gt), args.poses)
+    for note in notes:
+        print(f"gsffs evaluate: note: {args.poses}: {note}", file=sys.stderr)
     metric = bool(scene.source.get("metric", False))
     report = evaluate_poses(est, gt, metric, scene.scale_facts()["median_camera_distance"])
     report["poses"] = str(args.poses)
+    report["notes"] = notes
     name = args.name or Path(args.poses).stem
     print(markdown_table({name: report}))
-    if report["num_extra"]:
-        print(f"note: {report['num_extra']} estimates name images outside split {args.split!r}")
     if args.json:
         write_json_atomic(args.json, report)
     if args.plot:
@@ -371,10 +482,20 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
     )
     init.add_argument("--init-poses", default=None, help="initial poses (hloc pose file)")
     p.add_argument(
-        "--downscale", type=float, default=None, help="working resolution (default: the model's)"
+        "--downscale",
+        type=positive_float,
+        default=None,
+        help="working resolution (default: the model's)",
     )
     p.add_argument("--out", required=True, help="pose file to write (timing JSON goes beside it)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (threads divided)")
+    p.add_argument(
+        "--workers", type=positive_int, default=1, help="parallel processes (threads divided)"
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the queries an earlier run with the same settings finished in --out",
+    )
     p.add_argument("--quiet", action="store_true")
 
 
@@ -403,7 +524,6 @@ def _query_indices(scene, args) -> list[int]:
 @command("localize", "estimate query poses by feature / label / RGB alignment", _localize_arguments)
 def localize(args: argparse.Namespace) -> int:
     import dataclasses
-    from pathlib import Path
 
     from gsffs.atomic import write_json_atomic
     from gsffs.configs import apply_overrides, parse_set_args
@@ -413,12 +533,34 @@ def localize(args: argparse.Namespace) -> int:
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.localize.retrieval import read_pairs
     from gsffs.model.scene_file import load_model
+    from gsffs.outputs import check_output_file
 
+    out = Path(args.out)
+    init_file = out.with_name(out.stem + "_init.txt")
+    json_file = out.with_suffix(".json")
+    if len({out, init_file, json_file}) < 3:
+        raise InputError("the pose file must not end in .json: the timing JSON goes beside it", out)
+    inputs = [args.model, args.data, args.images, args.pairs, args.init_poses]
+    for path, what in ((out, "pose file"), (init_file, "initial-pose file"), (json_file, "JSON")):
+        check_output_file(path, inputs, what=what)
     model = load_model(args.model)
     downscale = model.downscale if args.downscale is None else args.downscale
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     queries = _query_indices(scene, args)
     cfg = apply_overrides(LOCALIZE_PROFILES[args.profile], parse_set_args(args.overrides))
+    settings = {
+        "mode": args.mode,
+        "profile": args.profile,
+        "config": dataclasses.asdict(cfg),
+        "model": str(args.model),
+        "data": str(args.data),
+    }
+    poses: dict[str, object] = {}
+    records: dict[str, dict] = {}
+    if args.resume:
+        poses, records = _finished_queries(out, json_file, settings)
+    names = [scene.names[i] for i in queries]
+    todo = [i for i in queries if scene.names[i] not in poses]
     localizer = Localizer(model, scene, args.mode, cfg)
     pairs = init = None
     if args.pairs:
@@ -426,44 +568,98 @@ def localize(args: argparse.Namespace) -> int:
         pairs = read_pairs(args.pairs, [scene.names[i] for i in queries], mapping)
     if args.init_poses:
         init = read_poses(args.init_poses)
-    starts = initial_poses(localizer, queries, pairs, init)
+    starts = initial_poses(localizer, todo, pairs, init)
+    starts_first = {}
+    if args.resume and init_file.is_file():
+        starts_first = read_poses(init_file)
+    starts_first.update({scene.names[i]: starts[i][0] for i in todo})
+
+    def write_outputs() -> None:
+        # Query order, finished ones only: every write leaves complete, consistent files.
+        done = [n for n in names if n in poses]
+        write_poses(out, {n: poses[n] for n in done})
+        write_poses(init_file, {n: starts_first[n] for n in done if n in starts_first})
+        write_json_atomic(
+            json_file,
+            {
+                **settings,
+                "workers": args.workers,
+                "initial_poses": str(init_file),
+                "queries": [records[n] for n in done],
+            },
+        )
+
+    def on_result(i: int, w2c, info: dict) -> None:
+        poses[scene.names[i]], records[scene.names[i]] = w2c, info
+        write_outputs()
+
+    if len(todo) < len(queries):
+        print(
+            f"[localize] resuming: {len(queries) - len(todo)} of {len(queries)} queries already "
+            f"in {out}",
+            file=sys.stderr,
+        )
     worker_args = {
         "model": str(args.model),
         "data": str(args.data),
         "format": args.format,
         "downscale": downscale,
     }
-    poses, records = localize_queries(
-        localizer, queries, starts, args.workers, worker_args, progress=not args.quiet
-    )
-    out = Path(args.out)
-    write_poses(out, poses)
-    init_file = out.with_name(out.stem + "_init.txt")
-    write_poses(init_file, {scene.names[i]: starts[i][0] for i in queries})
-    write_json_atomic(
-        out.with_suffix(".json"),
-        {
-            "mode": args.mode,
-            "profile": args.profile,
-            "config": dataclasses.asdict(cfg),
-            "model": str(args.model),
-            "data": str(args.data),
-            "workers": args.workers,
-            "initial_poses": str(init_file),
-            "queries": records,
-        },
-    )
-    secs = [r["seconds"] for r in records]
+    try:
+        localize_queries(
+            localizer,
+            todo,
+            starts,
+            args.workers,
+            worker_args,
+            progress=not args.quiet,
+            on_result=on_result,
+        )
+    except KeyboardInterrupt:
+        done = sum(n in poses for n in names)
+        print(
+            f"gsffs localize: stopped with {done} of {len(queries)} queries written to {out}; "
+            "run the same command with --resume to finish",
+            file=sys.stderr,
+        )
+        raise
+    write_outputs()
+    secs = [records[n]["seconds"] for n in names]
     print(
-        f"localized {len(poses)} queries ({args.mode}) in {sum(secs):.0f} s "
+        f"localized {len(names)} queries ({args.mode}) in {sum(secs):.0f} s "
         f"({sum(secs) / max(len(secs), 1):.1f} s per query) -> {out}"
     )
     return 0
 
 
+def _finished_queries(out: Path, json_file: Path, settings: dict) -> tuple[dict, dict]:
+    """The queries an earlier run wrote to ``out`` (and its JSON), if its settings match."""
+    from gsffs.geometry import read_poses
+
+    if not (out.is_file() and json_file.is_file()):
+        return {}, {}
+    try:
+        earlier = json.loads(json_file.read_text())
+        records = {r["name"]: r for r in earlier["queries"]}
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise InputError("cannot resume: not a localization record of gsffs", json_file) from None
+    changed = [k for k, v in settings.items() if json.loads(json.dumps(v)) != earlier.get(k)]
+    if changed:
+        raise InputError(
+            f"cannot resume: the earlier run used other settings ({', '.join(changed)}); "
+            "drop --resume to start over",
+            json_file,
+        )
+    poses = read_poses(out)
+    return {n: poses[n] for n in records if n in poses}, {
+        n: r for n, r in records.items() if n in poses
+    }
+
+
 def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
     p.add_argument("--out", required=True, help="private scene file to write (.safetensors)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing model file")
 
 
 @command(
@@ -472,9 +668,15 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     _export_private_arguments,
 )
 def export_private_cmd(args: argparse.Namespace) -> int:
-    from gsffs.model.scene_file import SceneModel, export_private
+    from gsffs.model.scene_file import export_private, resolve_model_path
+    from gsffs.outputs import check_output_file
 
-    report = export_private(SceneModel.load(args.model), args.out)
+    check_output_file(
+        args.out, inputs=[resolve_model_path(args.model)], force=args.force, what="private scene"
+    )
+    if Path(args.out).suffix != ".safetensors":
+        raise InputError("a private scene file must end in .safetensors", args.out)
+    report = export_private(full_model(args.model, "gsffs export-private"), args.out)
     mib = 1024 * 1024
     print(
         f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "
@@ -505,6 +707,11 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
         help="the held-out run the attack is scored on (alone, or also among --train-scenes: "
         "its views are split into two disjoint parts by camera position)",
     )
+    p.add_argument(
+        "--data",
+        default=None,
+        help="the eval run's scene, if it is no longer where the run recorded it",
+    )
     p.add_argument("--out", required=True, help="output folder (report, examples, weights)")
     from gsffs.audit.config import AUDIT_PROFILES
 
@@ -531,16 +738,20 @@ def privacy_audit(args: argparse.Namespace) -> int:
     from gsffs.audit.protocol import run_audit
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.errors import InputError
+    from gsffs.outputs import check_output_folder
 
     cfg = apply_overrides(AUDIT_PROFILES[args.profile], parse_set_args(args.overrides))
     train, evaluate = list(args.train_scenes), args.eval_scene
     if evaluate is None and train:
         raise InputError("--train-scenes needs --eval-scene (the held-out run)")
+    if evaluate is None and args.data:
+        raise InputError("--data names the scene of --eval-scene; give --eval-scene too")
+    check_output_folder(args.out, inputs=[*train, evaluate, args.data])
     if evaluate is None:
         train, evaluate = build_family(
             Path(args.out) / "scenes", cfg.family, cfg.n_threads, progress=not args.quiet
         )
-    report = run_audit(train, evaluate, args.out, cfg, progress=not args.quiet)
+    report = run_audit(train, evaluate, args.out, cfg, progress=not args.quiet, eval_data=args.data)
     for kind, r in report["results"].items():
         print(f"{kind:<13} PSNR {r['psnr']:6.2f} dB  SSIM {r['ssim']:.3f}  LPIPS null")
     print(f"storage check: {'ok' if report['storage_ok'] else 'FAILED'} -> {args.out}/audit.md")
@@ -560,7 +771,9 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
 @command("demo", "the whole pipeline on the embedded room scene (no download)", _demo_arguments)
 def demo(args: argparse.Namespace) -> int:
     from gsffs.demo import run_demo
+    from gsffs.outputs import check_output_folder
 
+    check_output_folder(args.out)
     run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet)
     return 0
 

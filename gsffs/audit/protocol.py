@@ -18,7 +18,6 @@ from features / from labels), ``inverters/<kind>.safetensors``, ``private/<scene
 
 from __future__ import annotations
 
-import io
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gsffs.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+from gsffs.atomic import png_bytes, write_bytes_atomic, write_json_atomic, write_text_atomic
 from gsffs.audit.config import AuditConfig
 from gsffs.audit.inputs import (
     KIND_TITLES,
@@ -96,16 +95,21 @@ def _data_path(model: SceneModel, model_file: Path) -> Path:
     return path
 
 
-def load_audit_scene(run: str | Path, name: str, out: Path, progress: bool = False) -> AuditScene:
+def load_audit_scene(
+    run: str | Path, name: str, out: Path, progress: bool = False, data: str | Path | None = None
+) -> AuditScene:
     """Load a trained run with features, export its private scene into ``out/private`` and
-    read it back from the file (what an attacker holds), with the storage audit."""
+    read it back from the file (what an attacker holds), with the storage audit. ``data``:
+    the run's scene, where it is no longer at the path the run recorded."""
     model_file = resolve_model_path(run)
     model = SceneModel.load(model_file)
     if model.features is None:
         raise InputError(
             "the privacy audit needs a run with features (gsffs train --stage all)", model_file
         )
-    scene = load_scene(_data_path(model, model_file), downscale=model.downscale)
+    scene = load_scene(
+        _data_path(model, model_file) if data is None else data, downscale=model.downscale
+    )
     private_file = out / "private" / f"{name}.safetensors"
     if progress:
         print(f"[privacy-audit] {name}: exporting the private scene -> {private_file}")
@@ -125,14 +129,6 @@ def _check_channels(sets: list[ViewMaps], kinds: list[str]) -> None:
             )
 
 
-def _to_png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def _image_metrics(pred: torch.Tensor, target: torch.Tensor) -> dict:
     return {"psnr": psnr(pred, target), "ssim": float(ssim(pred.clamp(0, 1), target))}
 
@@ -147,9 +143,11 @@ def run_audit(
     out: str | Path,
     cfg: AuditConfig,
     progress: bool = True,
+    eval_data: str | Path | None = None,
 ) -> dict:
     """Run the inversion attack and the storage audit; returns the report (also written to
-    ``out/audit.json`` and ``out/audit.md``)."""
+    ``out/audit.json`` and ``out/audit.md``). ``eval_data``: the eval run's scene, if it
+    moved since training."""
     t_start = time.perf_counter()
     kinds = check_kinds(list(cfg.kinds))
     if cfg.n_threads > 0:
@@ -172,7 +170,7 @@ def run_audit(
     split_eval = eval_in_train or not others
     names = _unique_names([*others, Path(eval_run)])
     scenes = [
-        load_audit_scene(r, n, out, progress)
+        load_audit_scene(r, n, out, progress, data=eval_data if r is eval_run else None)
         for r, n in zip([*others, eval_run], names, strict=True)
     ]
     ev = scenes[-1]
@@ -336,7 +334,7 @@ def _write_examples(
         stem = Path(eval_set.view_names[j]).stem
         path = out / "examples" / f"{eval_set.scene_name}_{stem}_triptych.png"
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(path, _to_png_bytes(np.concatenate(tiles, 1)))
+        write_bytes_atomic(path, png_bytes(np.concatenate(tiles, 1)))
         written.append(path)
     return written
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gsffs.atomic import save_figure_atomic
 from gsffs.geometry.pose_error import rotation_error_deg, translation_error
 
 METRIC_LADDER = [
@@ -29,6 +30,55 @@ METRIC_LADDER = [
     (5.0, 10.0),
 ]
 RELATIVE_LADDER = [(0.005, 0.5), (0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.1, 10.0)]
+
+
+def match_names(
+    estimates: Mapping[str, np.ndarray], names: list[str], source: str | Path
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Key the estimates by the scene's image names -> (estimates by scene name, notes).
+
+    An estimate matches a name exactly, or else by its path ending where that is unambiguous
+    (``0001.jpg`` or ``/abs/path/images/0001.jpg`` for ``images/0001.jpg``). Raises
+    InputError (naming ``source``) when the file holds no pose or no estimate matches any
+    name: scoring such a file would report a valid-looking 0/N run.
+    """
+    from gsffs.errors import InputError
+
+    if not estimates:
+        raise InputError("the pose file holds no poses", source)
+    wanted = set(names)
+    out = {n: w2c for n, w2c in estimates.items() if n in wanted}
+    parts = {n: Path(n).parts for n in names}
+    by_ending = []
+    for est_name, w2c in estimates.items():
+        if est_name in wanted:
+            continue
+        e = Path(est_name).parts
+        hits = [
+            n for n, p in parts.items()
+            if n not in out and (p[-len(e):] == e or e[-len(p):] == p)
+        ]  # fmt: skip
+        if len(hits) == 1:
+            out[hits[0]] = w2c
+            by_ending.append((est_name, hits[0]))
+    if not out:
+        raise InputError(
+            f"none of its {len(estimates)} poses names an image of the evaluated split "
+            f"(first: {next(iter(estimates))!r}; the split's names look like {names[0]!r})"
+            if names
+            else "the evaluated split has no images",
+            source,
+        )
+    notes = []
+    if by_ending:
+        a, b = by_ending[0]
+        notes.append(
+            f"{len(by_ending)} pose(s) matched by the end of their name (e.g. {a!r} -> {b!r})"
+        )
+    extra = len(estimates) - len(out)
+    if extra:
+        notes.append(f"{extra} pose(s) name no image of the evaluated split (ignored)")
+    return out, notes
 
 
 def evaluate_poses(
@@ -167,8 +217,7 @@ def plot_cumulative(reports: Mapping[str, dict], path: str | Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)

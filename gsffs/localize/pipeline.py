@@ -10,6 +10,7 @@ Modes (paper sec. 3.3 and 4; docs/method.md §1):
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -229,8 +230,13 @@ def localize_queries(
     workers: int = 1,
     worker_args: dict | None = None,
     progress: bool = True,
+    on_result: Callable[[int, np.ndarray, dict], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], list[dict]]:
-    """Localize every query; returns ({name: w2c}, per-query records in query order)."""
+    """Localize every query; returns ({name: w2c}, per-query records in query order).
+
+    ``on_result(i, w2c, record)`` is called as each query finishes (the CLI writes its
+    outputs there, so that an interrupted run keeps what it finished).
+    """
     import sys
 
     scene = localizer.scene
@@ -274,6 +280,8 @@ def localize_queries(
             if progress:
                 print("\r", end="", file=sys.stderr)
             poses[scene.names[i]], records[i] = best.w2c, info
+            if on_result is not None:
+                on_result(i, best.w2c, info)
             report(k, info)
     else:
         import multiprocessing as mp
@@ -296,9 +304,15 @@ def localize_queries(
             ),
         ) as pool:
             futures = [pool.submit(_worker_run, i, starts[i]) for i in queries]
-            for k, fut in enumerate(as_completed(futures), 1):
-                i, w2c, info = fut.result()
-                poses[scene.names[i]], records[i] = w2c, info
-                report(k, info)
+            try:
+                for k, fut in enumerate(as_completed(futures), 1):
+                    i, w2c, info = fut.result()
+                    poses[scene.names[i]], records[i] = w2c, info
+                    if on_result is not None:
+                        on_result(i, w2c, info)
+                    report(k, info)
+            except KeyboardInterrupt:  # the queries running finish, no new one starts
+                pool.shutdown(cancel_futures=True)
+                raise
     ordered = {scene.names[i]: poses[scene.names[i]] for i in queries}
     return ordered, [records[i] for i in queries]

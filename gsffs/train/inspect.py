@@ -12,6 +12,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gsffs.atomic import write_png_atomic
 from gsffs.data import Scene
 from gsffs.model.scene_file import SceneModel
 from gsffs.render import rasterize
@@ -83,10 +84,12 @@ def label_colors(labels: torch.Tensor, k: int) -> np.ndarray:
     return palette[labels.numpy()]
 
 
-def save_inspection(model: SceneModel, scene: Scene, i: int, out_dir: str | Path) -> list[Path]:
-    """Per level: a PNG strip [image | F2D | F3D | S2D | S3D] (features by PCA), upscaled."""
+def save_inspection(
+    model: SceneModel, scene: Scene, i: int, out_dir: str | Path, stem: str | Path | None = None
+) -> list[Path]:
+    """Per level: a PNG strip [image | F2D | F3D | S2D | S3D] (features by PCA), upscaled,
+    as ``out_dir / f"{stem}_{level}_features.png"`` (``stem``: the image name's stem)."""
     import cv2
-    from PIL import Image
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -106,7 +109,8 @@ def save_inspection(model: SceneModel, scene: Scene, i: int, out_dir: str | Path
             for t in (f2d_rgb, f3d_rgb, s2d, s3d)
         ]
         strip = np.concatenate(tiles, 1)
-        path = out_dir / f"{Path(scene.names[i]).stem}_{lv}_features.png"
-        Image.fromarray((np.clip(strip, 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
+        base = out_dir / (Path(scene.names[i]).stem if stem is None else stem)
+        path = base.with_name(f"{base.name}_{lv}_features.png")
+        write_png_atomic(path, strip)
         written.append(path)
     return written

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gsffs.atomic import write_png_atomic
 from gsffs.data import Scene
 from gsffs.model.scene_file import SceneModel
 from gsffs.render import RenderOutput, rasterize
@@ -30,13 +31,6 @@ def render_image(
         )
 
 
-def _to_png(path: Path, img: np.ndarray) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
-
-
 def depth_to_rgb(depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """Colour-map a depth image (turbo, near = red... far = blue), background black."""
     import matplotlib
@@ -51,27 +45,53 @@ def depth_to_rgb(depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return out
 
 
+def output_stems(names: list[str]) -> dict[str, Path]:
+    """Scene image names -> their renders' path stems relative to the output folder.
+
+    Folders the names share are dropped, the others kept (``seq-01/frame-000000.color.png``
+    -> ``seq-01/frame-000000.color``): names are unique within a scene, stems alone are not
+    (7-Scenes numbers the frames of every sequence from 0).
+    """
+    rels = {}
+    for name in names:
+        rel = Path(name)
+        rels[name] = Path(rel.name) if rel.is_absolute() or ".." in rel.parts else rel
+    parents = [r.parent.parts for r in rels.values()]
+    common = 0
+    while (
+        parents
+        and all(len(p) > common for p in parents)
+        and (len({p[common] for p in parents}) == 1)
+    ):
+        common += 1
+    return {n: Path(*r.parts[common:]).with_suffix("") for n, r in rels.items()}
+
+
 def render_split(
     model: SceneModel, scene: Scene, indices: list[int], out_dir: str | Path
 ) -> list[Path]:
     """Write RGB and depth PNGs (and normals where the render provides them) per image."""
     out_dir = Path(out_dir)
     written = []
+    stems = output_stems([scene.names[i] for i in indices])
     for i in indices:
         out = render_image(model, scene, i)
-        stem = Path(scene.names[i]).stem
-        rgb = out.render.clamp(0, 1).numpy()
-        _to_png(out_dir / f"{stem}_rgb.png", rgb)
-        _to_png(out_dir / f"{stem}_depth.png", depth_to_rgb(out.depth.numpy(), out.alpha.numpy()))
-        written += [out_dir / f"{stem}_rgb.png", out_dir / f"{stem}_depth.png"]
+        base = out_dir / stems[scene.names[i]]
+        files = {
+            "rgb": out.render.clamp(0, 1).numpy(),
+            "depth": depth_to_rgb(out.depth.numpy(), out.alpha.numpy()),
+        }
         normals = out.extras.get("normals")
         if normals is not None:
-            _to_png(out_dir / f"{stem}_normal.png", (normals.numpy() + 1) / 2)
-            written.append(out_dir / f"{stem}_normal.png")
+            files["normal"] = (normals.numpy() + 1) / 2
+        for kind, img in files.items():
+            path = base.with_name(f"{base.name}_{kind}.png")
+            write_png_atomic(path, img)
+            written.append(path)
         if model.features is not None:
             from gsffs.train.inspect import save_inspection
 
-            written += save_inspection(model, scene, i, out_dir)
+            written += save_inspection(model, scene, i, out_dir, stems[scene.names[i]])
     return written
 
 

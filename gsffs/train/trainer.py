@@ -24,10 +24,9 @@ from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from gsffs.atomic import write_text_atomic
+from gsffs.atomic import write_png_atomic, write_text_atomic
 from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.configs import to_dict
 from gsffs.data.depth_points import points_from_depth
@@ -472,15 +471,12 @@ class Trainer:
 
     # ---- outputs --------------------------------------------------------------------------
     def save_preview(self) -> Path:
-        from PIL import Image
-
         view = self.views(1)[0]
         with torch.no_grad():
             rgb = self.render_view(view).render.clamp(0, 1)
         both = torch.cat([view.image, rgb], 1).numpy()
         path = self.run_dir / "previews" / f"iter_{self.iteration:06d}.png"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray((both * 255 + 0.5).astype(np.uint8)).save(path)
+        write_png_atomic(path, both)
         return path
 
     def save_model(self) -> None:
@@ -498,7 +494,10 @@ class Trainer:
             "extent": self.extent,
             "render_mode": self.g.render_mode,
             "config": to_dict(self.cfg),
-            "data": str(self.scene.source.get("path")),
+            # Resolved: the audit and the viewer read it from other working directories.
+            "data": str(Path(self.scene.source["path"]).resolve())
+            if self.scene.source.get("path")
+            else "None",
         }
         if self.features is not None:
             tensors.update(self.features.tensors())

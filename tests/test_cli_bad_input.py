@@ -1,0 +1,263 @@
+"""Bad input to the CLI's outputs, scores, arguments and signals (the readers and model files
+have their own suites: test_data_bad_input.py, test_model_file_errors.py).
+
+Each case of the tables runs ``gsffs.cli.main`` in this process on a small trained run and
+expects a non-zero exit with a one-line error naming the path and the problem, and nothing
+written over what the user had; the others check what must survive (finished queries, the
+model file) and what must be written (the format the suffix names, distinct render names).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from synthetic import make_scene, small_joint_config
+
+from gsffs import cli
+from gsffs.data import load_scene
+from gsffs.geometry import read_poses, write_poses
+from gsffs.model.scene_file import SceneModel, export_private
+from gsffs.train.nvs import output_stems
+from gsffs.train.trainer import Trainer
+
+FAST = ["--set", "coarse_steps=3", "--set", "fine_steps=3", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A scene (8 views, 2 queries), a run trained with features, and its private scene."""
+    root = tmp_path_factory.mktemp("bad_input")
+    data = make_scene(root / "data", n_views=8)
+    cfg = small_joint_config(40, 60, 20, 30)
+    Trainer(load_scene(data), cfg, root / "run").train(progress=False)
+    export_private(SceneModel.load(root / "run"), root / "private.safetensors")
+    return {"data": data, "run": root / "run", "private": root / "private.safetensors"}
+
+
+def _main(capsys, *argv) -> tuple[int, str]:
+    try:
+        rc = cli.main([str(a) for a in argv])
+    except SystemExit as e:  # argparse refusing an argument
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _one_line_error(rc: int, err: str, *words: str) -> None:
+    assert rc == 2, err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "error:" in ln]
+    assert len(lines) == 1, err
+    for w in words:
+        assert w in lines[0], (w, err)
+
+
+# ---- class 1/2: outputs checked before the work, never over an input --------------------------
+
+
+def _output_cases(r, tmp: Path) -> list[tuple[list, tuple[str, ...]]]:
+    model_file = r["run"] / "model" / "scene.safetensors"
+    folder = tmp / "a_folder"
+    folder.mkdir(exist_ok=True)
+    a_file = tmp / "a_file.txt"
+    a_file.write_text("x\n")
+    other_model = tmp / "other.safetensors"
+    other_model.write_bytes(model_file.read_bytes())
+    init = tmp / "init.txt"
+    scene = load_scene(r["data"])
+    write_poses(init, {scene.names[i]: scene.w2c[i] for i in scene.split("query")})
+    loc = ["localize", "--model", r["run"], "--data", r["data"], *FAST]
+    return [
+        (["export-private", "--model", r["run"], "--out", model_file], ("one of this command",)),
+        (["export-private", "--model", model_file, "--out", model_file], ("one of this command",)),
+        (["export-private", "--model", r["run"], "--out", other_model], ("--force",)),
+        (["export-private", "--model", r["run"], "--out", tmp / "p.bin"], (".safetensors",)),
+        (["export-private", "--model", r["run"], "--out", folder], ("is a folder",)),
+        ([*loc, "--out", folder], ("is a folder", str(folder))),
+        ([*loc, "--out", a_file / "poses.txt"], ("is a file, not a folder",)),
+        ([*loc, "--out", "/proc/gsffs-test/poses.txt"], ("cannot write in folder",)),
+        ([*loc, "--out", tmp / "poses.json"], ("must not end in .json",)),
+        ([*loc, "--init-poses", init, "--out", init], ("one of this command's inputs",)),
+        (["render", "--model", r["run"], "--data", r["data"], "--out", a_file], ("is a file",)),
+        (
+            ["evaluate", "--poses", init, "--data", r["data"], "--json", init],
+            ("one of this command's inputs",),
+        ),
+        (["evaluate", "--poses", init, "--data", r["data"], "--plot", tmp / "x.txt"], ("format",)),
+        (["train", "--data", r["data"], "--out", a_file], ("is a file, not a folder",)),
+    ]
+
+
+def test_outputs_are_checked_before_the_work_and_never_overwrite_inputs(run, tmp_path, capsys):
+    cases = _output_cases(run, tmp_path)
+    model_file = run["run"] / "model" / "scene.safetensors"
+    before = {p: _digest(p) for p in (model_file, tmp_path / "other.safetensors")}
+    for argv, words in cases:
+        rc, err = _main(capsys, *argv)
+        _one_line_error(rc, err, *words)
+        assert "[localize]" not in err  # refused before any query ran
+    assert before == {p: _digest(p) for p in before}
+
+
+def test_force_overwrites_a_model_file(run, tmp_path, capsys):
+    target = tmp_path / "private.safetensors"
+    target.write_bytes(run["private"].read_bytes())
+    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", target)
+    assert rc == 2 and "--force" in err
+    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", target, "--force")
+    assert rc == 0, err
+
+
+def test_localize_writes_each_query_and_resumes(run, tmp_path, capsys):
+    out = tmp_path / "poses.txt"
+    args = ["localize", "--model", run["run"], "--data", run["data"], "--out", out, *FAST]
+    rc, err = _main(capsys, *args)
+    assert rc == 0, err
+    full = read_poses(out)
+    assert len(full) == 2
+    # As if the run had been stopped after its first query: the files hold that one only.
+    first = next(iter(full))
+    write_poses(out, {first: full[first]})
+    rc, err = _main(capsys, *args, "--resume")
+    assert rc == 0, err
+    assert "resuming: 1 of 2 queries" in err
+    resumed = read_poses(out)
+    assert list(resumed) == list(full)
+    np.testing.assert_allclose(resumed[first], full[first], atol=1e-9)
+    rc, err = _main(capsys, *args[:-1], "--set", "fine_steps=4", "--quiet", "--resume")
+    _one_line_error(rc, err, "cannot resume", "other settings (config)")
+
+
+def test_render_names_keep_their_folders_and_count_what_exists(run, tmp_path, capsys):
+    stems = output_stems(["seq-01/frame-000000.color.png", "seq-02/frame-000000.color.png"])
+    assert list(stems.values()) == [
+        Path("seq-01/frame-000000.color"),
+        Path("seq-02/frame-000000.color"),
+    ]
+    assert output_stems(["images/a.jpg", "images/b.jpg"]) == {
+        "images/a.jpg": Path("a"), "images/b.jpg": Path("b")
+    }  # fmt: skip
+    assert output_stems(["../../etc/x.png"]) == {"../../etc/x.png": Path("x")}
+    out = tmp_path / "renders"
+    rc, err = _main(capsys, "render", "--model", run["run"], "--data", run["data"], "--out", out)
+    assert rc == 0, err
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert not [p for p in files if p.name.startswith(".")]  # no temp files left
+    assert len(files) >= 2 * 2  # rgb + depth (+ feature strips) per query
+
+
+# ---- class 3/5: evaluate scores what it can, refuses what cannot be right ---------------------
+
+
+def _gt(run) -> dict[str, np.ndarray]:
+    scene = load_scene(run["data"])
+    return {scene.names[i]: scene.w2c[i] for i in scene.split("query")}
+
+
+def test_evaluate_refuses_files_that_match_nothing(run, tmp_path, capsys):
+    gt = _gt(run)
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# nothing\n")
+    other = tmp_path / "other.txt"
+    write_poses(other, {f"elsewhere/{i}.jpg": w for i, w in enumerate(gt.values())})
+    for path, words in ((empty, ("holds no poses",)), (other, ("none of its 2 poses",))):
+        rc, err = _main(capsys, "evaluate", "--poses", path, "--data", run["data"])
+        _one_line_error(rc, err, str(path), *words)
+
+
+def test_evaluate_matches_names_by_their_end_and_says_so(run, tmp_path, capsys):
+    gt = _gt(run)
+    by_base = tmp_path / "base.txt"  # names with the folders of another machine in front
+    write_poses(by_base, {f"/home/someone/images/{n}": w for n, w in gt.items()})
+    rc = cli.main(["evaluate", "--poses", str(by_base), "--data", str(run["data"])])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert "2 pose(s) matched by the end of their name" in out.err
+    assert f"| 2/{len(gt)} |" in out.out
+
+
+@pytest.mark.parametrize("suffix", ["pdf", "svg", "png"])
+def test_evaluate_plot_is_written_in_the_format_its_suffix_names(run, tmp_path, capsys, suffix):
+    poses = tmp_path / "gt.txt"
+    write_poses(poses, _gt(run))
+    plot = tmp_path / f"curves.{suffix}"
+    rc, err = _main(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--plot", plot)
+    assert rc == 0, err
+    head = plot.read_bytes()[:8]
+    assert {"pdf": b"%PDF", "png": b"\x89PNG", "svg": b"<?xml"}[suffix] in head
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["gt.txt", plot.name])
+
+
+# ---- class 7: arguments ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["--workers", "0"], "integer >= 1"),
+        (["--workers", "-2"], "integer >= 1"),
+        (["--downscale", "inf"], "finite number > 0"),
+        (["--downscale", "0"], "finite number > 0"),
+        (["--downscale", "nan"], "finite number > 0"),
+        (["--downscale", "abc"], "number > 0"),
+    ],
+)
+def test_bad_arguments_are_refused_by_the_parser(run, tmp_path, capsys, argv, words):
+    rc, err = _main(
+        capsys, "localize", "--model", run["run"], "--data", run["data"], "--out",
+        tmp_path / "p.txt", *argv,
+    )  # fmt: skip
+    assert rc == 2 and words in err and "Traceback" not in err
+
+
+def test_errors_speak_of_the_command_that_was_run(run, tmp_path, capsys):
+    for cmd in ("render", "eval-nvs"):
+        extra = ["--out", tmp_path / "r"] if cmd == "render" else []
+        rc, err = _main(capsys, cmd, "--model", run["private"], "--data", run["data"], *extra)
+        _one_line_error(rc, err, f"gsffs {cmd} needs the full model", str(run["private"]))
+        assert "--mode" not in err
+    out = tmp_path / "x.safetensors"
+    rc, err = _main(capsys, "export-private", "--model", run["private"], "--out", out)
+    _one_line_error(rc, err, "export-private needs the full model")
+    rc, err = _main(capsys, "privacy-audit", "--data", run["data"], "--out", tmp_path / "a")
+    _one_line_error(rc, err, "--eval-scene")
+
+
+def test_the_run_records_its_data_path_resolved(run):
+    meta = SceneModel.load(run["run"]).meta
+    assert Path(meta["data"]).is_absolute() and Path(meta["data"]) == run["data"].resolve()
+
+
+# ---- class 8: signals ------------------------------------------------------------------------
+
+
+def test_sigterm_stops_localize_cleanly_and_keeps_finished_queries(run, tmp_path):
+    out = tmp_path / "poses.txt"
+    cmd = [
+        sys.executable, "-m", "gsffs.cli", "localize", "--model", str(run["run"]),
+        "--data", str(run["data"]), "--out", str(out),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if "[localize] 1/2" in line and "elapsed" in line:  # the first query is written
+            proc.send_signal(signal.SIGTERM)
+            break
+    rest = proc.stderr.read()
+    rc = proc.wait(timeout=120)
+    assert rc == 143, "".join(seen) + rest
+    assert "SIGTERM" not in rest and "Aborted" not in rest and "Traceback" not in rest, rest
+    assert "--resume" in rest
+    assert len(read_poses(out)) == 1
