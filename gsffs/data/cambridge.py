@@ -17,10 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
-from gsffs.data.common import build_scene, image_size, strip_ext
+from gsffs.data.common import (
+    Where,
+    build_scene,
+    check_pose,
+    finite,
+    image_size,
+    make_camera,
+    quaternion_rotation,
+    read_text,
+    strip_ext,
+)
 from gsffs.data.scene import Scene
 from gsffs.errors import InputError
-from gsffs.geometry import PinholeCamera, quat_wxyz_to_matrix
 
 SPLIT_FILES = {"mapping": "dataset_train.txt", "query": "dataset_test.txt"}
 _HEADER_LINES = 3
@@ -30,10 +39,10 @@ def is_cambridge(path: Path) -> bool:
     return path.is_dir() and any((path / f).is_file() for f in SPLIT_FILES.values())
 
 
-def _read_dataset_txt(path: Path) -> list[tuple[str, np.ndarray, str]]:
+def _read_dataset_txt(path: Path) -> list[tuple[str, np.ndarray, Where]]:
     """[(name, 4x4 world-to-camera, where)] from one dataset_*.txt."""
     out = []
-    lines = path.read_text().splitlines()
+    lines = read_text(path, "Cambridge list file").splitlines()
     for lineno, raw in enumerate(lines[_HEADER_LINES:], start=_HEADER_LINES + 1):
         parts = raw.split()
         if not parts:
@@ -46,19 +55,17 @@ def _read_dataset_txt(path: Path) -> list[tuple[str, np.ndarray, str]]:
             v = np.array([float(x) for x in parts[1:]])
         except ValueError:
             raise InputError(f"non-numeric value in {raw!r}", path, lineno) from None
-        if not np.all(np.isfinite(v)) or abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
-            raise InputError(f"quaternion norm is {np.linalg.norm(v[3:]):.6f}, not 1", path, lineno)
-        rot = quat_wxyz_to_matrix(v[3:])
+        rot = quaternion_rotation(v[3:], path, lineno)
         w2c = np.eye(4)
         w2c[:3, :3] = rot
         w2c[:3, 3] = -rot @ v[:3]  # t = -R c
-        out.append((parts[0], w2c, f"{path}, line {lineno}"))
+        out.append((parts[0], check_pose(w2c, path, lineno), Where(path, lineno)))
     return out
 
 
-def read_nvm_focals(path: Path) -> dict[str, float]:
-    """{image name without extension: focal} from an NVM_V3 file's camera block."""
-    tokens_lines = [ln.split() for ln in path.read_text().splitlines()]
+def read_nvm_focals(path: Path) -> dict[str, tuple[float, int]]:
+    """{image name without extension: (focal, line)} from an NVM_V3 file's camera block."""
+    tokens_lines = [ln.split() for ln in read_text(path, "NVM file").splitlines()]
     k = 0
     while k < len(tokens_lines) and (not tokens_lines[k] or tokens_lines[k][0].startswith("NVM")):
         k += 1
@@ -71,10 +78,7 @@ def read_nvm_focals(path: Path) -> dict[str, float]:
         parts = tokens_lines[j] if j < len(tokens_lines) else []
         if len(parts) < 2:
             raise InputError("malformed NVM camera line", path, j + 1)
-        try:
-            out[strip_ext(parts[0])] = float(parts[1])
-        except ValueError:
-            raise InputError("non-numeric NVM focal", path, j + 1) from None
+        out[strip_ext(parts[0])] = (finite(parts[1], "focal", path, j + 1, positive=True), j + 1)
     return out
 
 
@@ -85,9 +89,11 @@ def read_cambridge(
     path = Path(path)
     if not is_cambridge(path):
         raise InputError("no dataset_train.txt / dataset_test.txt here", path)
+    if focal is not None:
+        focal = finite(focal, "focal", None, None, "focal= option", positive=True)
     entries, splits = [], {}
     for key, fname in SPLIT_FILES.items():
-        if (path / fname).is_file():
+        if (path / fname).exists():  # a folder of that name is refused by read_text
             rows = _read_dataset_txt(path / fname)
             splits[key] = list(range(len(entries), len(entries) + len(rows)))
             entries.extend(rows)
@@ -100,15 +106,19 @@ def read_cambridge(
         )
     focals = read_nvm_focals(nvm) if focal is None else {}
     names, paths, cams = [], [], []
-    for name, _, _ in entries:
+    for name, _, where in entries:
         img = path / name
         w, h = image_size(img)
-        f = focal if focal is not None else focals.get(strip_ext(name))
-        if f is None:
+        if focal is not None:
+            f, at = focal, where
+        elif strip_ext(name) in focals:
+            f, line = focals[strip_ext(name)]
+            at = Where(nvm, line)
+        else:
             raise InputError(f"image {name!r} has no camera in reconstruction.nvm", nvm)
         names.append(name)
         paths.append(img)
-        cams.append(PinholeCamera(f, f, w / 2, h / 2, w, h))
+        cams.append(make_camera(f, f, w / 2, h / 2, w, h, at.path, at.line, f"image {name!r}"))
     return build_scene(
         names=names,
         image_paths=paths,

@@ -14,6 +14,10 @@ is not undone: any rigid world frame serves, and poses stay consistent among the
 kept in ``source["applied_transform"]`` for whoever must map back to the COLMAP world.
 Per-frame ``mask_path`` and ``depth_file_path`` (scaled by ``depth_unit_scale_factor``,
 default 1e-3, 0 = invalid) are read when every frame has them.
+
+Checked as read (an InputError names the file and frame): ``w`` / ``h`` whole and > 0, focal
+lengths > 0, ``camera_angle_*`` in (0, pi), every number finite, ``transform_matrix`` rigid with
+last row (0, 0, 0, 1), paths strings.
 """
 
 from __future__ import annotations
@@ -24,11 +28,21 @@ from pathlib import Path
 
 import numpy as np
 
-from gsffs.data.common import build_scene, first_existing, image_size, splits_from_files
+from gsffs.data.common import (
+    Where,
+    build_scene,
+    check_pose,
+    finite,
+    first_existing,
+    image_size,
+    make_camera,
+    pixels,
+    read_text,
+    splits_from_files,
+)
 from gsffs.data.scene import DepthSpec, Scene
 from gsffs.errors import InputError
 from gsffs.geometry import PinholeCamera, c2w_opengl_to_w2c_opencv
-from gsffs.geometry.so3 import check_rotation
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".PNG")
 _DIST_KEYS = ("k1", "k2", "p1", "p2", "k3")
@@ -43,10 +57,16 @@ def is_nerf(path: Path) -> bool:
 
 def _load_json(path: Path) -> dict:
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path, "transforms file"))
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON: {e.msg}", path, e.lineno) from None
-    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
+    if not isinstance(data, dict):
+        raise InputError(
+            f"the top level must be a JSON object with a 'frames' list, got a "
+            f"{type(data).__name__}",
+            path,
+        )
+    if not isinstance(data.get("frames"), list):
         raise InputError("missing key 'frames' (a list of frames)", path)
     return data
 
@@ -59,36 +79,45 @@ def _resolve_image(base: Path, file_path: str) -> Path:
     return next((p.with_suffix(e) for e in _IMAGE_EXTS if p.with_suffix(e).is_file()), p)
 
 
-def _intrinsics(meta: dict, frame: dict, size: tuple[int, int], where: str, path: Path):
+def _intrinsics(
+    meta: dict, frame: dict, size: tuple[int, int], where: str, path: Path
+) -> tuple[PinholeCamera, np.ndarray | None]:
     """Pinhole camera and distortion of one frame: frame keys override the shared ones."""
 
     def get(key: str):
         return frame.get(key, meta.get(key))
 
-    try:
-        w = int(get("w")) if get("w") is not None else size[0]
-        h = int(get("h")) if get("h") is not None else size[1]
-        if get("fl_x") is not None:
-            fx = float(get("fl_x"))
-        elif get("camera_angle_x") is not None:
-            fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
-        else:
-            raise InputError(f"{where}: missing key 'fl_x' or 'camera_angle_x'", path)
-        if get("fl_y") is not None:
-            fy = float(get("fl_y"))
-        elif get("fl_x") is None and get("camera_angle_y") is not None:
-            fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y")))
-        else:
-            fy = fx
-        cx = float(get("cx")) if get("cx") is not None else w / 2
-        cy = float(get("cy")) if get("cy") is not None else h / 2
-        dist = np.array([float(get(k) or 0.0) for k in _DIST_KEYS])
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{where}: bad intrinsics value ({e})", path) from None
+    w = pixels(get("w"), "width (w)", path, None, where) if get("w") is not None else size[0]
+    h = pixels(get("h"), "height (h)", path, None, where) if get("h") is not None else size[1]
+    # Each value is checked where it is used (finite, make_camera): the message names the key.
+    if get("fl_x") is not None:
+        fx = get("fl_x")
+    elif get("camera_angle_x") is not None:
+        fx = 0.5 * w / math.tan(0.5 * _angle(get("camera_angle_x"), "camera_angle_x", where, path))
+    else:
+        raise InputError(f"{where}: missing key 'fl_x' or 'camera_angle_x'", path)
+    if get("fl_y") is not None:
+        fy = get("fl_y")
+    elif get("fl_x") is None and get("camera_angle_y") is not None:
+        fy = 0.5 * h / math.tan(0.5 * _angle(get("camera_angle_y"), "camera_angle_y", where, path))
+    else:
+        fy = fx
+    cx = get("cx") if get("cx") is not None else w / 2
+    cy = get("cy") if get("cy") is not None else h / 2
+    dist = np.array([finite(get(k) or 0.0, k, path, None, where) for k in _DIST_KEYS])
     model = get("camera_model")
     if model not in (None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
         raise InputError(f"{where}: unsupported camera model {model!r}", path)
-    return PinholeCamera(fx, fy, cx, cy, w, h), (dist if np.any(dist != 0) else None)
+    cam = make_camera(fx, fy, cx, cy, w, h, path, None, where)
+    return cam, (dist if np.any(dist != 0) else None)
+
+
+def _angle(value: object, key: str, where: str, path: Path) -> float:
+    """A field of view in radians, in (0, pi): 0 would make the focal length infinite."""
+    v = finite(value, key, path, None, where)
+    if not 0 < v < math.pi:
+        raise InputError(f"{where}: {key} must be in (0, pi) radians, got {v:g}", path)
+    return v
 
 
 def _frames(path: Path):
@@ -101,6 +130,9 @@ def _frames(path: Path):
         for key in ("file_path", "transform_matrix"):
             if key not in frame:
                 raise InputError(f"{where}: missing key {key!r}", path)
+        for key in ("file_path", "mask_path", "depth_file_path"):
+            if key in frame and not isinstance(frame[key], str):
+                raise InputError(f"{where}: {key} must be a string, got {frame[key]!r}", path)
         yield meta, frame, where
 
 
@@ -122,7 +154,9 @@ def read_nerf(path: str | Path, *, downscale: float = 1.0) -> Scene:
             json_files = {None: json_path}
     else:
         json_files = {None: path}
-    files = {k: p for k, p in json_files.items() if p.is_file()}
+    # Only the NeRF-synthetic test file is optional; a missing or unreadable other one is
+    # refused by read_text when it is loaded.
+    files = {k: p for k, p in json_files.items() if k != "query" or p.exists()}
     base = next(iter(files.values())).parent
 
     names, image_paths, cams, dists, w2cs, where_list, split_of = [], [], [], [], [], [], []
@@ -138,21 +172,25 @@ def read_nerf(path: str | Path, *, downscale: float = 1.0) -> Scene:
                 c2w = np.array(frame["transform_matrix"], dtype=np.float64)
             except (TypeError, ValueError):
                 raise InputError(f"{where}: transform_matrix is not numeric", jpath) from None
-            if c2w.shape == (3, 4):
-                c2w = np.vstack([c2w, [0, 0, 0, 1]])
-            if c2w.shape != (4, 4):
+            if c2w.shape not in ((3, 4), (4, 4)):
                 raise InputError(f"{where}: transform_matrix must be 4x4, got {c2w.shape}", jpath)
-            check_rotation(c2w[:3, :3], f"{jpath}: {where} ({name}) transform_matrix")
+            c2w = check_pose(c2w, jpath, None, f"{where} ({name}) transform_matrix")
             names.append(name)
             image_paths.append(img)
             cams.append(cam)
             dists.append(dist)
             w2cs.append(c2w_opengl_to_w2c_opencv(c2w))
-            where_list.append(f"{jpath}: {where} ({name})")
+            where_list.append(Where(jpath, None, f"{where} ({name})"))
             split_of.append(split)
             masks.append(base / frame["mask_path"] if "mask_path" in frame else None)
             depths.append(base / frame["depth_file_path"] if "depth_file_path" in frame else None)
-            depth_scale = float(meta.get("depth_unit_scale_factor", depth_scale))
+            if "depth_unit_scale_factor" in meta:
+                depth_scale = finite(
+                    meta["depth_unit_scale_factor"],
+                    "depth_unit_scale_factor",
+                    jpath,
+                    positive=True,
+                )
             applied = meta.get("applied_transform", applied)
             # Units are metres only where the file says so ("metric": true, or gsffs's room).
             metric = metric or bool(meta.get("metric", False)) or "gsffs_room" in meta

@@ -10,7 +10,12 @@ invalid. It is the raw depth-sensor image (f = 585), NOT registered to the colou
 stored as given and is only fit to serve as a rough prior (scale, near/far), not as per-pixel
 colour-aligned depth.
 
-Splits: ``TrainSplit.txt`` -> mapping, ``TestSplit.txt`` -> query (lines ``sequenceN``).
+Splits: ``TrainSplit.txt`` -> mapping, ``TestSplit.txt`` -> query (lines ``sequenceN``); a
+sequence in both is refused.
+
+A colour frame without its ``pose.txt`` is left out with a warning on stderr
+(``[data] warning: ...``, kept in ``Scene.notes``) saying how many, in which sequence, and the
+first; a sequence with colour frames and no pose file at all is refused.
 
 SfM pseudo ground truth (Brachmann et al., ICCV 2021): ``pgt=`` a COLMAP model folder, or one or
 more list files with lines ``name qw qx qy qz tx ty tz focal`` (world-to-camera, COLMAP
@@ -25,15 +30,20 @@ from pathlib import Path
 
 import numpy as np
 
-from gsffs.data.common import build_scene, strip_ext
+from gsffs.data.common import (
+    Where,
+    build_scene,
+    check_pose,
+    finite,
+    make_camera,
+    quaternion_rotation,
+    read_text,
+    strip_ext,
+    warn,
+)
 from gsffs.data.scene import DepthSpec, Scene
 from gsffs.errors import InputError
-from gsffs.geometry import (
-    PinholeCamera,
-    c2w_opencv_to_w2c_opencv,
-    check_rotation,
-    quat_wxyz_to_matrix,
-)
+from gsffs.geometry import PinholeCamera, c2w_opencv_to_w2c_opencv
 
 FOCAL, CX, CY, WIDTH, HEIGHT = 525.0, 320.0, 240.0, 640, 480
 DEPTH_FOCAL = 585.0
@@ -55,16 +65,18 @@ def is_sevenscenes(path: Path) -> bool:
 
 def read_pose_txt(path: Path) -> np.ndarray:
     """A 4x4 matrix of numbers from a 7-Scenes pose.txt."""
-    rows = [(k, r.split()) for k, r in enumerate(path.read_text().splitlines(), 1) if r.strip()]
+    text = read_text(path, "pose file")
+    rows = [(k, r.split()) for k, r in enumerate(text.splitlines(), 1) if r.strip()]
     for k, r in rows:
         if len(r) != 4:
             raise InputError(f"expected 4 numbers per line (a 4x4 pose), got {len(r)}", path, k)
     if len(rows) != 4:
         raise InputError(f"expected 4 lines of 4 numbers (a 4x4 pose), got {len(rows)}", path)
     try:
-        return np.array([[float(v) for v in r] for _, r in rows])
+        m = np.array([[float(v) for v in r] for _, r in rows])
     except ValueError:
         raise InputError("pose.txt has a non-numeric value", path) from None
+    return check_pose(m, path, None, "", tol=ROTATION_TOL)
 
 
 def nearest_rotation(r: np.ndarray) -> np.ndarray:
@@ -75,7 +87,7 @@ def nearest_rotation(r: np.ndarray) -> np.ndarray:
 
 def _read_split(path: Path, seqs: dict[int, list[int]]) -> list[int]:
     out: list[int] = []
-    for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, raw in enumerate(read_text(path, "split file").splitlines(), start=1):
         line = raw.strip()
         if not line:
             continue
@@ -91,13 +103,33 @@ def _read_split(path: Path, seqs: dict[int, list[int]]) -> list[int]:
     return out
 
 
-def _read_pgt_lists(paths: list[Path]) -> dict[str, tuple[np.ndarray, float, str]]:
-    """{name without extension: (w2c, focal, where)} from SfM pseudo-GT list files."""
+def _no_pose_frames(seq_dir: Path, posed: set[str], notes: list[str]) -> None:
+    """Colour frames without a pose file are left out: said on stderr, refused if that
+    leaves nothing of the sequence (then it was surely not meant)."""
+    colour = {p.name.split(".")[0]: p.name for p in seq_dir.glob("frame-*.color.*")}
+    missing = [colour[stem] for stem in sorted(colour) if stem not in posed]
+    if not missing:
+        return
+    if not posed:
+        raise InputError(
+            f"all {len(missing)} frame(s) have a colour image but no pose file "
+            f"(frame-XXXXXX.pose.txt), first {missing[0]}: nothing is left of this sequence",
+            seq_dir,
+        )
+    warn(
+        f"{len(missing)} frame(s) have a colour image but no pose file and are left out, "
+        f"first {missing[0]}",
+        seq_dir,
+        notes,
+    )
+
+
+def _read_pgt_lists(paths: list[Path]) -> dict[str, tuple[np.ndarray, PinholeCamera, Where]]:
+    """{name without extension: (w2c, camera, where)} from SfM pseudo-GT list files."""
     out = {}
     for path in paths:
-        if not path.is_file():
-            raise InputError("pseudo ground truth file not found", path)
-        for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
+        text = read_text(path, "pseudo ground truth file")
+        for lineno, raw in enumerate(text.splitlines(), start=1):
             parts = raw.split()
             if not parts or parts[0].startswith("#"):
                 continue
@@ -110,21 +142,25 @@ def _read_pgt_lists(paths: list[Path]) -> dict[str, tuple[np.ndarray, float, str
             except ValueError:
                 raise InputError(f"non-numeric value in {raw!r}", path, lineno) from None
             w2c = np.eye(4)
-            w2c[:3, :3] = quat_wxyz_to_matrix(v[:4])
+            w2c[:3, :3] = quaternion_rotation(v[:4], path, lineno)
             w2c[:3, 3] = v[4:7]
-            out[strip_ext(parts[0])] = (w2c, float(v[7]), f"{path}, line {lineno}")
+            focal = finite(v[7], "focal", path, lineno, positive=True)
+            cam = make_camera(focal, focal, CX, CY, WIDTH, HEIGHT, path, lineno)
+            out[strip_ext(parts[0])] = (check_pose(w2c, path, lineno), cam, Where(path, lineno))
     return out
 
 
-def _read_pgt_model(path: Path) -> dict[str, tuple[np.ndarray, PinholeCamera, str]]:
-    from gsffs.data.colmap import find_model_dir, model_poses, read_reconstruction
+def _read_pgt_model(path: Path) -> dict[str, tuple[np.ndarray, PinholeCamera, Where]]:
+    from gsffs.data.colmap import find_model_dir, model_format, model_poses, read_reconstruction
 
     model_dir = find_model_dir(path)
     if model_dir is None:
         raise InputError("pseudo ground truth: no COLMAP model here", path)
     posed = model_poses(read_reconstruction(model_dir), model_dir)
+    images = model_dir / f"images.{model_format(model_dir)}"
     return {
-        strip_ext(n): (w2c, cam, f"{model_dir}: image {n!r}") for n, (w2c, cam, _) in posed.items()
+        strip_ext(n): (w2c, cam, Where(images, None, f"image {n!r}"))
+        for n, (w2c, cam, _) in posed.items()
     }
 
 
@@ -143,8 +179,11 @@ def read_sevenscenes(
     )
     names, image_paths, depth_paths, w2cs, where, cams = [], [], [], [], [], []
     seqs: dict[int, list[int]] = {}
+    notes: list[str] = []
     for seq, d in seq_dirs:
-        for pose_file in sorted(d.glob("frame-*.pose.txt")):
+        pose_files = sorted(d.glob("frame-*.pose.txt"))
+        _no_pose_frames(d, {p.name[: -len(".pose.txt")] for p in pose_files}, notes)
+        for pose_file in pose_files:
             stem = pose_file.name[: -len(".pose.txt")]
             color = next(
                 (
@@ -159,18 +198,25 @@ def read_sevenscenes(
             image_paths.append(color)
             depth_paths.append(d / f"{stem}.depth.png")
             c2w = read_pose_txt(pose_file)
-            check_rotation(c2w[:3, :3], str(pose_file), tol=ROTATION_TOL)
             c2w[:3, :3] = nearest_rotation(c2w[:3, :3])
             w2cs.append(c2w_opencv_to_w2c_opencv(c2w))
-            where.append(f"{pose_file}")
+            where.append(Where(pose_file))
             cams.append(PinholeCamera(FOCAL, FOCAL, CX, CY, WIDTH, HEIGHT))
     if not names:
         raise InputError("no seq-XX/frame-XXXXXX.pose.txt files here", path)
-    notes: list[str] = []
     splits: dict[str, list[int]] = {}
     for key, fname in (("mapping", "TrainSplit.txt"), ("query", "TestSplit.txt")):
-        if (path / fname).is_file():
+        if (path / fname).exists():  # a folder of that name is refused by read_text
             splits[key] = _read_split(path / fname, seqs)
+            if not splits[key]:
+                warn("split file lists no sequences", path / fname, notes)
+    both = set(splits.get("mapping", [])) & set(splits.get("query", []))
+    if both:
+        raise InputError(
+            f"{len(both)} image(s) are in both TrainSplit.txt and TestSplit.txt, e.g. "
+            f"{names[min(both)]!r}",
+            path / "TestSplit.txt",
+        )
     if not splits:
         notes.append("no TrainSplit.txt/TestSplit.txt: all images are in 'mapping'")
         splits = {"mapping": list(range(len(names)))}
@@ -181,19 +227,15 @@ def read_sevenscenes(
         pgt_paths = [Path(p) for p in (pgt if isinstance(pgt, list) else [pgt])]
         if len(pgt_paths) == 1 and pgt_paths[0].is_dir():
             table = _read_pgt_model(pgt_paths[0])
-            get_cam = lambda entry: entry[1]  # noqa: E731
         else:
             table = _read_pgt_lists(pgt_paths)
-            get_cam = lambda entry: PinholeCamera(  # noqa: E731
-                entry[1], entry[1], CX, CY, WIDTH, HEIGHT
-            )
         for i, n in enumerate(names):
             entry = table.get(strip_ext(n))
             if entry is None:
                 raise InputError(
                     f"image {n!r} has no pose in the pseudo ground truth", pgt_paths[0]
                 )
-            w2cs[i], cams[i], where[i] = entry[0], get_cam(entry), entry[2]
+            w2cs[i], cams[i], where[i] = entry
     have_depth = [p.is_file() for p in depth_paths]
     depth = (
         DepthSpec(depth_paths, scale=0.001, invalid=(0, 65535), registered=False)
