@@ -20,6 +20,11 @@ ask which one they hold: ``splats()`` (the Gaussians ready for ``rasterize``, 3D
 applied), ``levels``, ``level_channels(level)`` (per-Gaussian features of a full model,
 one-hot labels of a private one), ``encoders`` and ``downscale``. ``load_model`` reads
 either; ``SceneModel.load`` / ``PrivateScene.load`` insist on one kind.
+
+A file may come from someone else, so it is validated whole before any model is built from
+it (:func:`validate_scene`, :func:`validate_private`: the schema of each kind, run by
+``gsffs.model.validate``): a wrong shape, dtype, metadata type, missing or extra tensor or a
+bad value is one ``InputError`` naming the file and the problem.
 """
 
 from __future__ import annotations
@@ -31,11 +36,30 @@ from typing import NamedTuple
 import torch
 
 from gsffs.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
+from gsffs.configs import from_dict
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
-from gsffs.model.encoders import FeatureEncoders
-from gsffs.model.feature_field import FeatureField
-from gsffs.model.gaussians import GaussianModel
+from gsffs.model.encoders import EncoderConfig, FeatureEncoders
+from gsffs.model.feature_field import FeatureConfig, FeatureField
+from gsffs.model.gaussians import MAX_SH_DEGREE, GaussianModel
+from gsffs.model.validate import (
+    FLOAT,
+    INT,
+    MetaSpec,
+    Rule,
+    TensorSpec,
+    Validator,
+    above,
+    at_least,
+    class_labels,
+    each,
+    finite,
+    no_zero_rows,
+    non_negative,
+    one_of,
+    positive,
+    within,
+)
 from gsffs.render import RenderOutput, apply_3d_filter, rasterize
 
 SCENE_KIND = "gsffs.scene"
@@ -43,6 +67,7 @@ PRIVATE_KIND = "gsffs.private_scene"
 # The only metadata a private scene file carries (gsffs.audit.storage checks it).
 PRIVATE_META_KEYS = ("kind", "levels", "num_classes", "encoders", "num_gaussians", "downscale")
 GEOMETRY_KEYS = ("geometry.means", "geometry.scales", "geometry.quats", "geometry.opacities")
+LEVELS = ("coarse", "fine")  # the encoders have one head each
 
 
 class PrivacyError(RuntimeError):
@@ -168,16 +193,15 @@ class PrivateScene:
     def from_tensors(cls, tensors: dict, meta: dict, path: Path) -> PrivateScene:
         if meta.get("kind") != PRIVATE_KIND:
             raise InputError(f"not a private scene file (kind={meta.get('kind')!r})", path)
+        validate_private(tensors, meta, path)
         levels = list(meta["levels"])
-        extra = [k for k in tensors if not allowed_private_tensor(k, levels)]
-        if extra:
-            raise InputError(f"private scene holds tensors it must not hold: {extra[:5]}", path)
         enc = {k[len("encoders.") :]: v for k, v in tensors.items() if k.startswith("encoders.")}
+        # float32 whatever float type the file used: rasterize takes one dtype for all
         return cls(
-            tensors["geometry.means"],
-            tensors["geometry.scales"],
-            tensors["geometry.quats"],
-            tensors["geometry.opacities"],
+            tensors["geometry.means"].float(),
+            tensors["geometry.scales"].float(),
+            tensors["geometry.quats"].float(),
+            tensors["geometry.opacities"].float(),
             {lv: tensors[f"labels.{lv}"].long() for lv in levels},
             int(meta["num_classes"]),
             FeatureEncoders.from_tensors(meta["encoders"], enc),
@@ -237,12 +261,11 @@ def load_model(path: str | Path) -> SceneModel | PrivateScene:
     if kind != SCENE_KIND:
         raise InputError(f"not a gsffs scene file (kind={kind!r})", file)
     tensors, meta = load_checkpoint(file)
-    try:
-        gaussians = GaussianModel.from_tensors(tensors)
-    except KeyError as exc:
-        raise InputError(f"scene file lacks tensor {exc}", file) from None
+    validate_scene(tensors, meta, file)
+    gaussians = GaussianModel.from_tensors(tensors)
     features = FeatureField.from_tensors(tensors, meta["features"]) if "features" in meta else None
-    return SceneModel(gaussians, tensors.get("filter_3d"), meta, file, features)
+    filter_3d = tensors["filter_3d"].float() if "filter_3d" in tensors else None
+    return SceneModel(gaussians, filter_3d, meta, file, features)
 
 
 @torch.no_grad()
@@ -293,3 +316,179 @@ def export_private(model: SceneModel, path: str | Path) -> dict:
         "bytes_per_gaussian_private": geometry_bytes / max(n, 1),
         "bytes_per_gaussian_full": Path(model.path).stat().st_size / max(n, 1),
     }
+
+
+# ---- what a scene file must hold (checked whole before anything is built) -------------------
+def _level_names(levels: list[str]) -> str | None:
+    if not levels:
+        return "names no levels"
+    unknown = [lv for lv in levels if lv not in LEVELS]
+    if unknown:
+        return f"names unknown levels {unknown} (a scene has {list(LEVELS)})"
+    if len(set(levels)) != len(levels):
+        return f"names a level twice: {levels}"
+    return None
+
+
+PRIVATE_META = (
+    MetaSpec("kind", "str"),
+    MetaSpec("levels", "list[str]", rule=_level_names),
+    MetaSpec("num_classes", "int", rule=at_least(1)),
+    MetaSpec("num_gaussians", "int", rule=at_least(0)),
+    MetaSpec("encoders", "object"),
+    MetaSpec("downscale", "number", required=False, rule=above(0)),
+)
+SCENE_META = (
+    MetaSpec("kind", "str"),
+    MetaSpec("render_mode", "str", required=False, rule=one_of("gof", "ewa")),
+    MetaSpec("sh_degree", "int", required=False, rule=one_of(*range(MAX_SH_DEGREE + 1))),
+    MetaSpec("has_features", "bool", required=False),
+    MetaSpec("config", "object", required=False),
+    MetaSpec("config.image_downscale", "number", required=False, rule=above(0)),
+    MetaSpec("features", "object", required=False),
+    MetaSpec("features.feature_config", "object"),
+    MetaSpec("features.encoders", "object"),
+    MetaSpec("features.triplanes", "object", required=False),
+    MetaSpec("iteration", "int", required=False),
+    MetaSpec("extent", "number?", required=False),
+    MetaSpec("data", "str", required=False),
+)
+FEATURE_RULES: dict[str, Rule] = {
+    "levels": _level_names,
+    "dim": at_least(1),
+    "num_classes": at_least(1),
+    "coarse_resolution": at_least(2),
+    "fine_resolution": at_least(2),
+}
+ENCODER_RULES: dict[str, Rule] = {
+    "backbone": one_of("conv", "dinov2"),
+    "dim": at_least(1),
+    "num_classes": at_least(1),
+    "proj_dim": at_least(1),
+    "conv_dims": each(at_least(1)),
+    "conv_depths": each(at_least(0)),
+    "fine_width": at_least(1),
+    "head_hidden": at_least(1),
+}
+
+
+def _encoder_module(config: dict) -> FeatureEncoders:
+    """The encoders ``FeatureEncoders.from_tensors`` builds before it loads the weights."""
+    cfg = EncoderConfig.from_dict(config)
+    if cfg.backbone == "dinov2" and cfg.dinov2_config is None:
+        raise InputError("backbone 'dinov2' needs 'dinov2_config' (the saved model's config)")
+    return FeatureEncoders(cfg, _weights_from_tensors=True)
+
+
+def _private_geometry() -> list[TensorSpec]:
+    """Activated, the 3D filter folded in: what ``rasterize`` takes as it is."""
+    return [
+        TensorSpec("geometry.means", FLOAT, ("N", 3), (finite,)),
+        TensorSpec("geometry.scales", FLOAT, ("N", 3), (finite, positive("stored linear"))),
+        TensorSpec("geometry.quats", FLOAT, ("N", 4), (finite, no_zero_rows("quaternion"))),
+        TensorSpec("geometry.opacities", FLOAT, ("N",), (finite, within(0, 1, "activated"))),
+    ]
+
+
+def _scene_gaussians() -> list[TensorSpec]:
+    """Unconstrained parameters (log-scales, opacity logits): any finite value is valid; raw
+    quaternions are normalised when used, so only an all-zero one is not."""
+    return [
+        TensorSpec("gaussians.means", FLOAT, ("N", 3), (finite,)),
+        TensorSpec("gaussians.log_scales", FLOAT, ("N", 3), (finite,)),
+        TensorSpec("gaussians.quats", FLOAT, ("N", 4), (finite, no_zero_rows("quaternion"))),
+        TensorSpec("gaussians.opacity_logits", FLOAT, ("N",), (finite,)),
+        TensorSpec("gaussians.sh_dc", FLOAT, ("N", 3), (finite,)),
+        TensorSpec("gaussians.sh_rest", FLOAT, ("N", "S", 3), (finite,)),
+        TensorSpec("filter_3d", FLOAT, ("N",), (finite, non_negative("3D filter sizes")), False),
+    ]
+
+
+def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | Path | None) -> None:
+    """Everything a private scene must hold and nothing more; else one InputError."""
+    v = Validator(path)
+    v.meta(meta, PRIVATE_META)
+    extra_meta = sorted(set(meta) - set(PRIVATE_META_KEYS))
+    if extra_meta:
+        v.add(
+            f"metadata a private scene must not hold: {extra_meta} (only {list(PRIVATE_META_KEYS)})"
+        )
+    v.done()
+    encoders, k, levels = meta["encoders"], meta["num_classes"], meta["levels"]
+    v.config(EncoderConfig, encoders, "encoders", ENCODER_RULES)
+    v.done()
+    enc_k = encoders.get("num_classes", EncoderConfig.num_classes)
+    if enc_k != k:  # the label renders and the heads' logits would not line up
+        v.add(f"metadata 'encoders.num_classes' is {enc_k}, but 'num_classes' is {k}")
+    encoder_specs = v.module("encoders.", lambda: _encoder_module(encoders), "encoders")
+    v.done()
+    v.symbols["N"] = (meta["num_gaussians"], "metadata num_gaussians")
+    specs = _private_geometry()
+    specs += [TensorSpec(f"labels.{lv}", INT, ("N",), (class_labels(k),)) for lv in levels]
+
+    def unexpected(names: list[str]) -> str:
+        forbidden = [n for n in names if not allowed_private_tensor(n, levels)]
+        if forbidden:
+            return (
+                f"holds tensors a private scene must not hold: {forbidden[:5]} (only geometry, "
+                "one label per Gaussian per level and the encoder weights)"
+            )
+        return f"holds encoder tensors its encoder config does not define: {names[:5]}"
+
+    v.tensors(tensors, specs + encoder_specs, unexpected)
+
+
+def validate_scene(tensors: dict[str, torch.Tensor], meta: dict, path: str | Path | None) -> None:
+    """Everything a full scene file must hold and nothing more; else one InputError."""
+    v = Validator(path)
+    v.meta(meta, SCENE_META)
+    has = meta.get("has_features")
+    if isinstance(has, bool) and has != ("features" in meta):
+        entry = "no 'features' entry" if has else "a 'features' entry"
+        v.add(f"metadata 'has_features' is {str(has).lower()}, but the metadata has {entry}")
+    v.done()
+    specs = _scene_gaussians()
+    v.choices["S"] = tuple((d + 1) ** 2 - 1 for d in range(MAX_SH_DEGREE + 1))
+    if "sh_degree" in meta:
+        d = meta["sh_degree"]
+        v.symbols["S"] = ((d + 1) ** 2 - 1, f"metadata sh_degree {d}")
+    levels: list[str] = []
+    if "features" in meta:
+        where = "features.feature_config"
+        v.config(FeatureConfig, meta["features"]["feature_config"], where, FEATURE_RULES)
+        v.config(EncoderConfig, meta["features"]["encoders"], "features.encoders", ENCODER_RULES)
+        v.done()
+        try:  # well typed by now; what the config classes still refuse is the file's problem
+            cfg = from_dict(FeatureConfig, meta["features"]["feature_config"])
+            enc = EncoderConfig.from_dict(meta["features"]["encoders"])
+        except InputError as exc:
+            raise InputError(f"metadata 'features': {exc.problem}", path) from None
+        for key in ("dim", "num_classes"):
+            if getattr(enc, key) != getattr(cfg, key):
+                v.add(
+                    f"metadata 'features.encoders.{key}' is {getattr(enc, key)}, but "
+                    f"'{where}.{key}' is {getattr(cfg, key)}"
+                )
+        specs += v.module(
+            "encoders.", lambda: _encoder_module(meta["features"]["encoders"]), "features.encoders"
+        )
+        v.done()
+        levels = list(cfg.levels)
+        v.symbols["D"] = (cfg.dim, f"metadata {where}.dim")
+        v.symbols["K"] = (cfg.num_classes, f"metadata {where}.num_classes")
+        for lv in levels:
+            r = f"R_{lv}"
+            v.symbols[r] = (getattr(cfg, f"{lv}_resolution"), f"metadata {where}.{lv}_resolution")
+            tp, pr = f"triplane_{lv}.", f"prototypes_{lv}."
+            specs += [
+                TensorSpec(tp + "planes", FLOAT, (3, "D", r, r), (finite,)),
+                # files written before the spelling was unified say "box_centre"
+                TensorSpec(tp + "box_center", FLOAT, (3,), (finite,), aliases=(tp + "box_centre",)),
+                TensorSpec(tp + "box_half_size", FLOAT, (3,), (finite, positive("a box size"))),
+                TensorSpec(pr + "features", FLOAT, ("K", "D"), (finite,)),
+                TensorSpec(pr + "labels", INT, ("N",), (class_labels(cfg.num_classes),)),
+            ]
+    what = f"levels {levels}" if levels else "no feature field"
+    v.tensors(
+        tensors, specs, lambda names: f"holds unexpected tensors {names[:5]} (a scene with {what})"
+    )
