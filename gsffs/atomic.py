@@ -69,14 +69,15 @@ def _finite(x: object) -> object:
 
 
 def png_bytes(img) -> bytes:
-    """A float image in [0, 1] ([H, W] or [H, W, 3]) or a uint8 one, encoded as PNG."""
+    """An image encoded as PNG: float in [0, 1] ([H, W] or [H, W, 3]) to 8 bits; integer
+    arrays as they are (uint8, or uint16 for a depth map in millimetres)."""
     import io
 
     import numpy as np
     from PIL import Image
 
     arr = np.asarray(img)
-    if arr.dtype != np.uint8:
+    if arr.dtype.kind == "f":
         arr = (np.clip(arr, 0, 1) * 255 + 0.5).astype(np.uint8)
     buf = io.BytesIO()
     Image.fromarray(arr).save(buf, format="PNG")

@@ -156,6 +156,36 @@ def test_render_names_keep_their_folders_and_count_what_exists(run, tmp_path, ca
     assert len(files) >= 2 * 2  # rgb + depth (+ feature strips) per query
 
 
+def test_an_os_error_while_writing_is_one_line(run, tmp_path, capsys, monkeypatch):
+    """The checks pass, then the disk fills up: one line naming the file, no traceback."""
+    import errno
+
+    import gsffs.atomic
+
+    def full_disk(path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    poses = tmp_path / "gt.txt"
+    write_poses(poses, _gt(run))
+    monkeypatch.setattr(gsffs.atomic, "write_text_atomic", full_disk)  # the JSON report's
+    report = tmp_path / "report.json"
+    rc, err = _main(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--json", report)
+    _one_line_error(rc, err, str(report), "No space left on device")
+
+
+def test_png_files_are_written_whole_and_keep_their_bit_depth(tmp_path):
+    from PIL import Image
+
+    from gsffs.atomic import png_bytes, write_png_atomic
+
+    depth = (np.arange(12, dtype=np.uint16) * 5000).reshape(3, 4)
+    write_png_atomic(tmp_path / "d.png", depth)
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "d.png")), depth)
+    rgb = np.linspace(0, 1, 24, dtype=np.float32).reshape(2, 4, 3)
+    assert png_bytes(rgb)[:4] == b"\x89PNG"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png"]  # no temp file left
+
+
 # ---- class 3/5: evaluate scores what it can, refuses what cannot be right ---------------------
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gsffs.atomic import write_text_atomic
+from gsffs.atomic import write_png_atomic, write_text_atomic
 from gsffs.configs import Profiles
 from gsffs.geometry.conventions import invert_pose, w2c_opencv_to_c2w_opengl
 
@@ -312,7 +312,6 @@ def generate_room(
     out_dir: str | Path, cfg: RoomConfig = RoomConfig(), progress: bool = False
 ) -> Path:
     """Write the room scene to ``out_dir`` (transforms.json, images/, depth/, split files)."""
-    from PIL import Image
 
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
@@ -324,9 +323,9 @@ def generate_room(
     for k, w2c in enumerate(poses):
         rgb, depth = render_view(w2c, f, f, cx, cy, cfg.width, cfg.height, cfg.seed)
         stem = f"frame_{k:04d}"
-        Image.fromarray((rgb * 255 + 0.5).astype(np.uint8)).save(out / "images" / f"{stem}.png")
+        write_png_atomic(out / "images" / f"{stem}.png", (rgb * 255 + 0.5).astype(np.uint8))
         mm = np.clip(np.round(depth * 1000), 0, 65534).astype(np.uint16)
-        Image.fromarray(mm).save(out / "depth" / f"{stem}.png")
+        write_png_atomic(out / "depth" / f"{stem}.png", mm)
         frames.append(
             {
                 "file_path": f"images/{stem}.png",
