@@ -5,6 +5,7 @@ the private scene localizes as the in-memory private view of the full model."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -114,3 +115,61 @@ def test_progress_line_reports_each_levels_own_loss(trained, capsys):
     for level in records[0]["levels"]:
         assert f"{level['level']} {level['first_loss']:.4g} -> {level['best_loss']:.4g}" in line[-1]
     assert [lv["level"] for lv in records[0]["levels"]] == ["coarse", "fine"]
+
+
+def test_privacy_localization_reads_no_image_of_the_map(trained, tmp_path):
+    """The mapping images deleted, privacy localization (label retrieval + refinement) still
+    runs and gives the same poses: nothing of the map's appearance is read."""
+    import shutil
+
+    from gsffs.localize.pipeline import initial_poses
+
+    scene, _, private = trained
+    data = Path(scene.source["path"])
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    results = []
+    for delete in (False, True):
+        scene_copy = load_scene(copy)
+        if delete:
+            for i in scene_copy.split("mapping"):
+                Path(scene_copy.image_paths[i]).unlink()
+        loc = Localizer(private, scene_copy, "privacy", cfg, n_threads=1)
+        queries = scene_copy.split("query")
+        starts = initial_poses(loc, queries)
+        results.append([loc.localize(i, starts[i])[0].w2c for i in queries])
+    for a, b in zip(*results, strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(InputError, match="reads no image of the map"):
+        Localizer(
+            private, scene, "privacy", dataclasses.replace(cfg, retrieval="encoder")
+        ).retrieve(scene.load_image(0), 1)
+
+
+def test_label_maps_are_what_the_client_sends(trained, tmp_path):
+    """A query's label maps, written and read back, localize as the image does; retrieval
+    by rendered label maps picks a mapping view near the query."""
+    from gsffs.localize.query import load_query_labels, query_labels, save_query_labels
+
+    scene, _, private = trained
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    loc = Localizer(private, scene, "privacy", cfg, n_threads=1)
+    centers = scene.centers
+    for i in scene.split("query"):
+        q = query_labels(private.encoders, scene.load_image(i))
+        save_query_labels(tmp_path / "q.safetensors", q)
+        back = load_query_labels(tmp_path / "q.safetensors")
+        assert back.labels.keys() == q.labels.keys()
+        for lv in q.labels:
+            np.testing.assert_array_equal(back.labels[lv], q.labels[lv])
+        start = scene.w2c[loc.retrieve_labels(back, 1)[0]]
+        from_labels, _ = loc.localize_labels(back, scene.cameras[i], [start])
+        from_image, _ = loc.localize(i, [start])
+        np.testing.assert_allclose(from_labels.w2c, from_image.w2c, atol=1e-9)
+        # the retrieved view is one of the two mapping cameras nearest to the query
+        mapping = loc.mapping
+        nearest = sorted(mapping, key=lambda j: np.linalg.norm(centers[j] - centers[i]))[:2]
+        assert loc.retrieve_labels(back, 1)[0] in nearest
+    with pytest.raises(InputError, match="computed from a"):
+        loc.label_levels(q, scene.cameras[0].at_stride(2))

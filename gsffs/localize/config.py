@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from gsffs.configs import Profiles
 
 MODES = ("feature", "privacy", "photometric")
+RETRIEVALS = ("auto", "encoder", "thumbnail", "labels")
 
 
 @dataclass
@@ -33,7 +34,9 @@ class LocalizeConfig:
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
     # the CE (objectives.label_objective; 0 = the paper's plain CE); docs/method.md §6.
     label_smoothing: float = 0.5
-    retrieval: str = "auto"  # "encoder" (GeM of coarse features) | "thumbnail" | "auto"
+    # "encoder" (GeM of coarse features) | "thumbnail" | "labels" (label-map histograms, the
+    # privacy mode's: no image of the map read) | "auto" (labels in privacy mode, else encoder)
+    retrieval: str = "auto"
 
 
 LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")

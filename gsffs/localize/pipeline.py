@@ -17,9 +17,11 @@ import torch
 
 from gsffs.data import Scene
 from gsffs.errors import InputError
+from gsffs.geometry.camera import PinholeCamera
 from gsffs.geometry.conventions import camera_center
-from gsffs.localize.config import MODES, LocalizeConfig
+from gsffs.localize.config import MODES, RETRIEVALS, LocalizeConfig
 from gsffs.localize.objectives import feature_objective, label_objective, photometric_objective
+from gsffs.localize.query import QueryLabels, query_labels
 from gsffs.localize.refine import (
     OPTIMIZERS,
     Level,
@@ -28,8 +30,9 @@ from gsffs.localize.refine import (
     refine_pose,
     scene_bounds,
 )
-from gsffs.localize.retrieval import gem_pool, thumbnail_descriptor, top_k
+from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
 from gsffs.model.scene_file import PrivateScene, SceneModel, load_model
+from gsffs.render import rasterize
 from gsffs.threads import adapt_threads, set_threads, user_set_threads
 
 
@@ -74,23 +77,75 @@ class Localizer:
         self._db: np.ndarray | None = None
 
     # ---- retrieval ------------------------------------------------------------------------
-    def _descriptor(self, image: np.ndarray) -> np.ndarray:
+    def _retrieval_kind(self) -> str:
         kind = self.cfg.retrieval
         if kind == "auto":
-            kind = "encoder" if self.encoders is not None else "thumbnail"
+            if self.mode == "privacy":
+                kind = "labels"
+            else:
+                kind = "encoder" if self.encoders is not None else "thumbnail"
+        if self.mode == "privacy" and kind != "labels":
+            raise InputError(
+                f"privacy localization reads no image of the map, and retrieval {kind!r} "
+                "describes the mapping images: use retrieval 'labels' (the default), a pairs "
+                "file or initial poses"
+            )
+        if kind not in RETRIEVALS:
+            raise InputError(f"retrieval must be one of {RETRIEVALS}, got {kind!r}")
+        return kind
+
+    def _descriptor(self, image: np.ndarray) -> np.ndarray:
+        kind = self._retrieval_kind()
         if kind == "thumbnail":
             return thumbnail_descriptor(image)
         if self.encoders is None:
-            raise InputError("retrieval 'encoder' needs a model with encoders")
+            raise InputError(f"retrieval {kind!r} needs a model with encoders")
+        if kind == "labels":
+            return self._label_descriptor(query_labels(self.encoders, image))
         with torch.no_grad():
             enc = self.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
         return gem_pool(enc["coarse"][0]).numpy()
 
+    def _retrieval_level(self) -> str:
+        return "coarse" if "coarse" in self.channels else next(iter(self.channels))
+
+    def _label_descriptor(self, q: QueryLabels) -> np.ndarray:
+        return label_descriptor(q.labels[self._retrieval_level()], q.num_classes)
+
+    def rendered_labels(self, i: int) -> np.ndarray:
+        """The label map the scene renders at image i's pose, at the retrieval level's
+        resolution: argmax of the blended one-hot labels, -1 where alpha < min_alpha."""
+        level = self._retrieval_level()
+        cam = self.scene.cameras[i]
+        if level == "coarse":
+            cam = cam.at_stride(self.encoders.coarse_stride)
+        w2c = torch.as_tensor(self.scene.w2c[i], dtype=torch.float32)
+        with torch.no_grad():
+            out = rasterize(*self.splats, self.channels[level], w2c, cam, n_threads=self.n_threads)
+        labels = out.render.argmax(-1)
+        labels[out.alpha < self.cfg.min_alpha] = -1
+        return labels.numpy()
+
+    def _database(self) -> np.ndarray:
+        if self._db is None:
+            if self._retrieval_kind() == "labels":
+                k = self.channels[self._retrieval_level()].shape[1]
+                rows = [label_descriptor(self.rendered_labels(i), k) for i in self.mapping]
+            else:
+                rows = [self._descriptor(self.scene.load_image(i)) for i in self.mapping]
+            self._db = np.stack(rows)
+        return self._db
+
     def retrieve(self, image: np.ndarray, k: int) -> list[int]:
         """Indices (into the scene) of the k most similar mapping images."""
-        if self._db is None:
-            self._db = np.stack([self._descriptor(self.scene.load_image(i)) for i in self.mapping])
-        idx = top_k(self._descriptor(image)[None], self._db, k)[0]
+        return self._nearest(self._descriptor(image), k)
+
+    def retrieve_labels(self, q: QueryLabels, k: int) -> list[int]:
+        """Like :meth:`retrieve`, from the label maps a client sent (privacy mode)."""
+        return self._nearest(self._label_descriptor(q), k)
+
+    def _nearest(self, desc: np.ndarray, k: int) -> list[int]:
+        idx = top_k(desc[None], self._database(), k)[0]
         return [self.mapping[j] for j in idx]
 
     # ---- refinement -----------------------------------------------------------------------
@@ -108,6 +163,8 @@ class Localizer:
                 n_threads=self.n_threads,
             )
             return [Level("rgb", obj, cfg.photometric_steps, cfg.photometric_lr)]
+        if self.mode == "privacy":
+            return self.label_levels(query_labels(self.encoders, image), cam)
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
         stride = self.encoders.coarse_stride
@@ -117,26 +174,54 @@ class Localizer:
             if lv not in self.channels:
                 continue
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
-            if self.mode == "feature":
-                obj = feature_objective(
-                    self.splats,
-                    self.channels[lv],
-                    enc[lv][0],
-                    level_cam,
-                    cfg.min_alpha,
-                    n_threads=self.n_threads,
+            obj = feature_objective(
+                self.splats,
+                self.channels[lv],
+                enc[lv][0],
+                level_cam,
+                cfg.min_alpha,
+                n_threads=self.n_threads,
+            )
+            out.append(Level(lv, obj, *steps[lv]))
+        return out
+
+    def label_levels(self, q: QueryLabels, camera: PinholeCamera) -> list[Level]:
+        """The privacy mode's levels from a query's label maps (all a client sends) and the
+        intrinsics of its image (``camera``, at the working resolution)."""
+        if self.mode != "privacy":
+            raise InputError(f"label maps localize in privacy mode, not {self.mode!r}")
+        if (q.width, q.height) != (camera.width, camera.height):
+            raise InputError(
+                f"the label maps were computed from a {q.width}x{q.height} image, the camera "
+                f"is {camera.width}x{camera.height}"
+            )
+        cfg = self.cfg
+        steps = {"coarse": (cfg.coarse_steps, cfg.coarse_lr), "fine": (cfg.fine_steps, cfg.fine_lr)}
+        out = []
+        for lv in ("coarse", "fine"):
+            if lv not in self.channels:
+                continue
+            if lv not in q.labels:
+                raise InputError(f"the query's label maps have no {lv!r} level")
+            k = self.channels[lv].shape[1]
+            if q.num_classes != k:
+                raise InputError(f"the label maps have {q.num_classes} classes, the scene {k}")
+            level_cam = camera.at_stride(self.encoders.coarse_stride) if lv == "coarse" else camera
+            labels2d = torch.from_numpy(q.labels[lv])
+            if tuple(labels2d.shape) != (level_cam.height, level_cam.width):
+                raise InputError(
+                    f"the {lv} label map is {tuple(labels2d.shape)}, expected "
+                    f"{(level_cam.height, level_cam.width)} for this camera"
                 )
-            else:
-                labels2d = enc[f"{lv}_logits"][0].argmax(0)
-                obj = label_objective(
-                    self.splats,
-                    self.channels[lv],
-                    labels2d,
-                    level_cam,
-                    cfg.min_alpha,
-                    n_threads=self.n_threads,
-                    smoothing=cfg.label_smoothing,
-                )
+            obj = label_objective(
+                self.splats,
+                self.channels[lv],
+                labels2d,
+                level_cam,
+                cfg.min_alpha,
+                n_threads=self.n_threads,
+                smoothing=cfg.label_smoothing,
+            )
             out.append(Level(lv, obj, *steps[lv]))
         return out
 
@@ -146,30 +231,60 @@ class Localizer:
         t0 = time.perf_counter()
         # Only the photometric objective depends on the start (its SH colours); the others
         # encode the query once for every start.
-        shared = None if self.mode == "photometric" else self.levels(i, image, starts[0])
-        results = [
-            refine_pose(
-                w2c,
-                self.levels(i, image, w2c) if shared is None else shared,
-                self.distance,
-                self.bounds,
-                self.cfg.patience,
-                on_step,
-                self.cfg.optimizer,
-            )
-            for w2c in starts
-        ]
+        if self.mode == "photometric":
+            results = [
+                _refine_starts(self, self.levels(i, image, w2c), [w2c], on_step)[0]
+                for w2c in starts
+            ]
+        else:
+            results = _refine_starts(self, self.levels(i, image, starts[0]), starts, on_step)
+        return self._record(self.scene.names[i], results, t0)
+
+    def localize_labels(
+        self,
+        q: QueryLabels,
+        camera: PinholeCamera,
+        starts: list[np.ndarray] | None = None,
+        name: str = "query",
+        on_step=None,
+    ) -> tuple[RefineResult, dict]:
+        """Privacy localization from what a client sends: its label maps and intrinsics.
+        ``starts``: initial poses (default: the retrieved mapping poses, ``cfg.top_k``)."""
+        t0 = time.perf_counter()
+        if starts is None:
+            starts = [self.scene.w2c[j] for j in self.retrieve_labels(q, self.cfg.top_k)]
+        results = _refine_starts(self, self.label_levels(q, camera), starts, on_step)
+        return self._record(name, results, t0)
+
+    def _record(
+        self, name: str, results: list[RefineResult], t0: float
+    ) -> tuple[RefineResult, dict]:
         best = pick_best(results)
         info = {
-            "name": self.scene.names[i],
+            "name": name,
             "status": best.status,
             "seconds": time.perf_counter() - t0,
-            "starts": len(starts),
+            "starts": len(results),
             "initial_loss": best.initial_loss,
             "final_loss": best.final_loss,
             "levels": best.levels,
         }
         return best, info
+
+
+def _refine_starts(localizer: Localizer, levels: list[Level], starts, on_step=None):
+    return [
+        refine_pose(
+            w2c,
+            levels,
+            localizer.distance,
+            localizer.bounds,
+            localizer.cfg.patience,
+            on_step,
+            localizer.cfg.optimizer,
+        )
+        for w2c in starts
+    ]
 
 
 def initial_poses(

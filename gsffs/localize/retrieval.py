@@ -7,6 +7,9 @@ the method is agnostic to the descriptor). Descriptors here:
   baseline; needs nothing trained);
 * ``encoder``: GeM-pooled coarse features of the trained 2D encoder (the offline default
   once a feature model exists);
+* ``labels``: class histograms of a coarse label map (:func:`label_descriptor`), the
+  privacy mode's: the query's map from the client, the mapping views' rendered from the
+  private scene, so no image of the map is read;
 * external retrieval: a pairs file in the hloc format (``query db`` per line, e.g. from
   NetVLAD or DenseVLAD), read with ``read_pairs``.
 """
@@ -37,6 +40,24 @@ def gem_pool(features: torch.Tensor, p: float = 3.0) -> torch.Tensor:
     """Generalised-mean pooling of a [D, h, w] map -> unit [D] (of the features' magnitudes)."""
     x = features.clamp(min=1e-6).pow(p).mean(dim=(1, 2)).pow(1.0 / p)
     return x / x.norm().clamp(min=1e-12)
+
+
+def label_descriptor(labels: np.ndarray, num_classes: int, grid: int = 2) -> np.ndarray:
+    """A unit vector describing a label map: class histograms of the whole map and of a
+    ``grid`` x ``grid`` split (where things are, coarsely), square-rooted (Hellinger, so
+    that cosine similarity compares distributions) and normalised.
+
+    Pixels with a negative label (nothing rendered) are left out.
+    """
+    t = torch.as_tensor(labels, dtype=torch.long)
+    valid = t >= 0
+    one_hot = F.one_hot(t.clamp(min=0), num_classes).float() * valid[..., None]
+    maps = one_hot.permute(2, 0, 1)[None]  # [1, K, h, w]
+    parts = [maps.sum((2, 3)).flatten()]
+    if grid > 1:
+        parts.append(F.adaptive_avg_pool2d(maps, grid).flatten())
+    desc = torch.cat([p / p.sum().clamp(min=1e-12) for p in parts]).sqrt()
+    return (desc / desc.norm().clamp(min=1e-12)).numpy()
 
 
 def describe(images: Sequence[np.ndarray], descriptor: Descriptor) -> np.ndarray:
