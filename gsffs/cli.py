@@ -656,6 +656,48 @@ def _finished_queries(out: Path, json_file: Path, settings: dict) -> tuple[dict,
     }
 
 
+def _query_labels_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="private scene, run folder or scene file")
+    p.add_argument("--data", required=True, help="scene with the query images")
+    _add_format_option(p)
+    p.add_argument("--split", default="query", help="queries: the images of this split")
+    p.add_argument("--images", default=None, metavar="LIST", help="or: a file of image names")
+    p.add_argument(
+        "--downscale",
+        type=positive_float,
+        default=None,
+        help="working resolution (default: the model's)",
+    )
+    p.add_argument("--out", required=True, help="folder for one label file per query")
+
+
+@command(
+    "query-labels",
+    "the label maps a privacy client sends: the scene's query-side nets on each query image",
+    _query_labels_arguments,
+)
+def query_labels_cmd(args: argparse.Namespace) -> int:
+    from gsffs.data import load_scene
+    from gsffs.localize.query import query_labels, save_query_labels
+    from gsffs.model.scene_file import load_model
+    from gsffs.outputs import check_output_folder
+    from gsffs.train.nvs import output_stems
+
+    check_output_folder(args.out, inputs=[args.model, args.data, args.images])
+    model = load_model(args.model)
+    if model.encoders is None:
+        raise InputError("this model has no query-side nets (train the joint phase)", args.model)
+    downscale = model.downscale if args.downscale is None else args.downscale
+    scene = load_scene(args.data, format=args.format, downscale=downscale)
+    queries = _query_indices(scene, args)
+    stems = output_stems([scene.names[i] for i in queries])
+    for i in queries:
+        path = Path(args.out) / f"{stems[scene.names[i]]}.labels.safetensors"
+        save_query_labels(path, query_labels(model.encoders, scene.load_image(i)))
+    print(f"wrote the label maps of {len(queries)} queries to {args.out}")
+    return 0
+
+
 def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
     p.add_argument("--out", required=True, help="private scene file to write (.safetensors)")

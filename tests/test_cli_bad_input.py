@@ -291,3 +291,17 @@ def test_sigterm_stops_localize_cleanly_and_keeps_finished_queries(run, tmp_path
     assert "SIGTERM" not in rest and "Aborted" not in rest and "Traceback" not in rest, rest
     assert "--resume" in rest
     assert len(read_poses(out)) == 1
+
+
+def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
+    from gsffs.localize.query import load_query_labels
+
+    out = tmp_path / "labels"
+    rc, err = _main(
+        capsys, "query-labels", "--model", run["private"], "--data", run["data"], "--out", out
+    )
+    assert rc == 0, err
+    files = sorted(out.glob("*.labels.safetensors"))
+    assert len(files) == 2
+    q = load_query_labels(files[0])
+    assert set(q.labels) == {"coarse", "fine"} and q.labels["fine"].shape == (q.height, q.width)
