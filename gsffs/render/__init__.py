@@ -4,7 +4,7 @@
 Modules:
 
 * ``rasterize``: the dispatcher (input checks, backend and mode switch);
-* ``projection``: EWA projection of 3D Gaussians (plain torch), the Mip-Splatting 3D filter;
+* ``projection``: EWA projection of 3D Gaussians (numba kernels), the Mip-Splatting 3D filter;
 * ``binning``: tile binning -> ``TileBins``;
 * ``ewa`` / ``gof``: host glue of the two CPU modes (set-up + ``torch.autograd.Function``
   around the numba kernels ``kernels_ewa`` / ``kernels_gof``, which share

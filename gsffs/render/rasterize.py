@@ -1,7 +1,8 @@
 """The one public rasterizer: 3D Gaussians + per-Gaussian channels -> maps, differentiable.
 
-Pipeline (docs/method.md §5, as gsplat): projection in plain torch (autograd carries gradients
-to the Gaussians and to the pose), tile binning, then rasterize-to-pixels by a backend:
+Pipeline (docs/method.md §5, as gsplat): projection (numba kernels with a hand-written
+backward on the CPU, torch elsewhere; gradients reach the Gaussians and the pose), tile
+binning, then rasterize-to-pixels by a backend:
 
 * ``"numba"``: the CPU kernels (host glue ``gsffs.render.ewa`` / ``gsffs.render.gof``), the
   CPU default;
@@ -29,7 +30,11 @@ from gsffs.render.ewa import rasterize_to_pixels
 from gsffs.render.gof import gof_ray_params, rasterize_gof
 from gsffs.render.gsplat_backend import rasterize_gsplat
 from gsffs.render.output import RenderOutput
-from gsffs.render.projection import apply_3d_filter, project_gaussians
+from gsffs.render.projection import (
+    apply_3d_filter,
+    project_gaussians,
+    project_gaussians_reference,
+)
 from gsffs.render.reference import (
     ALPHA_MIN,
     GOF_NEAR,
@@ -150,6 +155,14 @@ def _validate(means, quats, scales, opacities, channels, viewmat, background, fi
             raise InputError(problem)
 
 
+def _projection(backend: str):
+    """The reference backend projects with the torch reference too: all of it is the
+    reference then, so comparing backends compares the projection kernels as well."""
+    if backend == "reference":
+        return lambda *args, n_threads=None, **kwargs: project_gaussians_reference(*args, **kwargs)
+    return project_gaussians
+
+
 def _pixels(
     backend: str,
     means2d: torch.Tensor,
@@ -259,7 +272,7 @@ def rasterize(
             tile_size,
         )
 
-    proj = project_gaussians(
+    proj = _projection(backend)(
         means,
         quats,
         scales,
@@ -275,6 +288,7 @@ def rasterize(
         far=far,
         filter_3d=filter_3d,
         antialiased=antialiased,
+        n_threads=n_threads,
     )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()  # densification reads the view-space gradient
@@ -362,9 +376,10 @@ def _rasterize_gof(
     fx, fy, cx, cy, width, height = intrinsics
     if filter_3d is not None:
         scales, opacities = apply_3d_filter(scales, opacities, filter_3d)
-    proj = project_gaussians(
-        means, quats, scales, opacities, viewmat, fx, fy, cx, cy, width, height, near=near, far=far
-    )
+    proj = _projection(backend)(
+        means, quats, scales, opacities, viewmat, fx, fy, cx, cy, width, height,
+        near=near, far=far, n_threads=n_threads,
+    )  # fmt: skip
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
