@@ -228,19 +228,35 @@ def benchmark(args: argparse.Namespace) -> dict:
         ("GSFFs-PR Privacy", "privacy", private_path, storage["private_scene_bytes"]),
         ("Vanilla-GS (photometric)", "photometric", run, full_bytes),
     ]
+    # The privacy pipeline as deployed starts from its own retrieval, which reads no image of
+    # the map (label maps rendered from the private scene): its row and the refinement from it.
+    private_loc = Localizer(load_model(private_path), scene, "privacy", cfg)
+    t0 = time.perf_counter()
+    label_starts = initial_poses(private_loc, queries)
+    wall = time.perf_counter() - t0
+    label_init = {scene.names[i]: label_starts[i][0] for i in queries}
+    record("retrieval (labels)", label_init, "poses_retrieval_labels.txt", wall / n, wall, None,
+           {"kind": "labels"})  # fmt: skip
+    runs.insert(
+        2,
+        ("GSFFs-PR Privacy, label retrieval", "privacy", private_path,
+         storage["private_scene_bytes"]),
+    )  # fmt: skip
     for name, mode, model_path, size in runs:
         if mode == "feature":
             loc = feature
         elif mode == "privacy":  # from the exported file, not the full model in memory
-            loc = Localizer(load_model(private_path), scene, mode, cfg)
+            loc = private_loc
         else:
             loc = Localizer(model, scene, mode, cfg)
+        run_starts = label_starts if name.endswith("label retrieval") else starts
         t0 = time.perf_counter()
         poses, recs = localize_queries(
-            loc, queries, starts, args.workers, {**worker_args, "model": str(model_path)}
+            loc, queries, run_starts, args.workers, {**worker_args, "model": str(model_path)}
         )
         wall = time.perf_counter() - t0
-        write_json_atomic(out / f"poses_{mode}.json", {"mode": mode, "queries": recs})
+        stem = f"poses_{mode}" + ("_label_retrieval" if run_starts is label_starts else "")
+        write_json_atomic(out / f"{stem}.json", {"mode": mode, "queries": recs})
         secs = sum(r["seconds"] for r in recs) / n
         statuses = [r["status"] for r in recs]
         extra = {"model": str(model_path), "num_ok": statuses.count("ok")}
@@ -256,7 +272,7 @@ def benchmark(args: argparse.Namespace) -> dict:
             lv: sum(s * ms for s, ms in v) / max(1, sum(s for s, _ in v))
             for lv, v in per_level.items()
         }
-        record(name, poses, f"poses_{mode}.txt", secs, wall, size, extra)
+        record(name, poses, f"{stem}.txt", secs, wall, size, extra)
 
     scfg = StructureConfig()
     pairs = None
@@ -322,7 +338,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{n} query images, {'metric' if metric else 'non-metric'} (median camera-to-scene "
         f"distance {distance:.4g}). Training ({tr.get('profile', 'reused run')}): {train_s}, "
         f"peak memory {peak}. Localization profile cpu{' + demo quick steps' if args.quick else ''}"
-        f", {threads} thread(s), {args.workers} worker(s); starts from {retrieval} retrieval.\n\n"
+        f", {threads} thread(s), {args.workers} worker(s); starts from {retrieval} retrieval (the "
+        "label-retrieval row: from the privacy pipeline's own, which reads no mapping image).\n\n"
         f"Model sizes: full scene {full_bytes / mib:.2f} MiB, private scene "
         f"{storage['private_scene_bytes'] / mib:.2f} MiB ({storage['num_gaussians']} Gaussians). "
         "s / query: per-query time as recorded by each method (retrieval: describing the "

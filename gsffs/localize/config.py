@@ -1,6 +1,6 @@
 """Localization configuration: the refinement schedule and its named profiles.
 
-``cpu`` (the default): L-BFGS, 20 coarse + 30 fine iterations, 8-11 s per fox query on a
+``cpu`` (the default): L-BFGS, 20 coarse + 30 fine iterations, 5-7 s per fox query on a
 2-core CPU; about the same errors as the paper's Adam schedule in 2.6x fewer renders
 (benchmarks/results/refinement_feature.md, refinement_privacy.md). ``7scenes``,
 ``cambridge``, ``indoor6``: the paper's Adam steps and learning rates per dataset (appendix
