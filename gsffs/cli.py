@@ -328,17 +328,22 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _model_data_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
-    p.add_argument("--data", required=True, help="scene folder or file")
-    _add_format_option(p)
-    p.add_argument("--split", default="query", help="which split (default: query)")
+def _add_model_downscale_option(p: argparse.ArgumentParser) -> None:
+    """--downscale for commands that read a trained model: its own resolution by default."""
     p.add_argument(
         "--downscale",
         type=positive_float,
         default=None,
         help="working resolution (default: the model's)",
     )
+
+
+def _model_data_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
+    p.add_argument("--data", required=True, help="scene folder or file")
+    _add_format_option(p)
+    p.add_argument("--split", default="query", help="which split (default: query)")
+    _add_model_downscale_option(p)
 
 
 def _load_model_and_scene(args: argparse.Namespace):
@@ -481,12 +486,7 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
         "--pairs", default=None, help="hloc pairs file (query db) for the initial pose"
     )
     init.add_argument("--init-poses", default=None, help="initial poses (hloc pose file)")
-    p.add_argument(
-        "--downscale",
-        type=positive_float,
-        default=None,
-        help="working resolution (default: the model's)",
-    )
+    _add_model_downscale_option(p)
     p.add_argument("--out", required=True, help="pose file to write (timing JSON goes beside it)")
     p.add_argument(
         "--workers", type=positive_int, default=1, help="parallel processes (threads divided)"
@@ -662,12 +662,7 @@ def _query_labels_arguments(p: argparse.ArgumentParser) -> None:
     _add_format_option(p)
     p.add_argument("--split", default="query", help="queries: the images of this split")
     p.add_argument("--images", default=None, metavar="LIST", help="or: a file of image names")
-    p.add_argument(
-        "--downscale",
-        type=positive_float,
-        default=None,
-        help="working resolution (default: the model's)",
-    )
+    _add_model_downscale_option(p)
     p.add_argument("--out", required=True, help="folder for one label file per query")
 
 
