@@ -284,6 +284,9 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="YAML file of config overrides")
     _add_set_option(p, "override one config field, e.g. --set geometry.iterations=500")
     p.add_argument("--resume", action="store_true", help="continue from RUN's last checkpoint")
+    p.add_argument(
+        "--force", action="store_true", help="start over in a run folder that holds a run"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -309,6 +312,18 @@ def train(args: argparse.Namespace) -> int:
 
     cfg = resolve_train_config(args)
     check_output_folder(args.out, inputs=[args.data, args.init], what="run folder")
+    made = [
+        p
+        for p in (Path(args.out) / "checkpoints" / "latest.safetensors",
+                  Path(args.out) / "model" / "scene.safetensors")
+        if p.is_file()
+    ]  # fmt: skip
+    if made and not (args.resume or args.force or args.stage == "features"):
+        raise InputError(
+            f"the run folder holds a run ({made[0].relative_to(args.out)}): --resume continues "
+            "it, --force starts over and overwrites it",
+            args.out,
+        )
     scene = load_scene(args.data, format=args.format, downscale=cfg.image_downscale)
     trainer = Trainer(scene, cfg, args.out)
     until = cfg.geometry.iterations if args.stage == "geometry" else cfg.total_iterations

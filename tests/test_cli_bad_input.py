@@ -109,6 +109,14 @@ def test_outputs_are_checked_before_the_work_and_never_overwrite_inputs(run, tmp
     assert before == {p: _digest(p) for p in before}
 
 
+def test_train_does_not_start_over_in_a_trained_run(run, capsys):
+    model_file = run["run"] / "model" / "scene.safetensors"
+    before = _digest(model_file)
+    rc, err = _main(capsys, "train", "--data", run["data"], "--out", run["run"], "--quiet")
+    _one_line_error(rc, err, "holds a run", "--resume", "--force")
+    assert _digest(model_file) == before
+
+
 def test_force_overwrites_a_model_file(run, tmp_path, capsys):
     target = tmp_path / "private.safetensors"
     target.write_bytes(run["private"].read_bytes())
