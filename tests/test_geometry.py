@@ -12,7 +12,6 @@ from gsffs.errors import InputError
 from gsffs.geometry import (
     c2w_opengl_to_w2c_opencv,
     camera_center,
-    check_rotation,
     invert_pose,
     matrix_to_quat,
     quat_to_matrix,
@@ -91,14 +90,6 @@ def test_quaternion_matrix_round_trip_including_180_degrees():
         r = so3_exp(axis * math.pi)
         assert torch.allclose(quat_to_matrix(matrix_to_quat(r)), r, atol=1e-10)
         assert torch.isclose(so3_log(r).norm(), torch.tensor(math.pi, dtype=torch.float64))
-
-
-def test_check_rotation_rejects_non_rotations():
-    check_rotation(np.eye(3), "x")
-    with pytest.raises(InputError, match="det"):
-        check_rotation(np.diag([1.0, 1.0, -1.0]), "image a.png")
-    with pytest.raises(InputError, match="image b.png"):
-        check_rotation(np.eye(3) * 1.01, "image b.png")
 
 
 def test_opengl_opencv_conversion():

@@ -24,12 +24,12 @@ from gsffs.data.common import (
     finite,
     image_size,
     make_camera,
-    quaternion_rotation,
     read_text,
     strip_ext,
 )
 from gsffs.data.scene import Scene
 from gsffs.errors import InputError
+from gsffs.geometry.conventions import quaternion_rotation
 
 SPLIT_FILES = {"mapping": "dataset_train.txt", "query": "dataset_test.txt"}
 _HEADER_LINES = 3

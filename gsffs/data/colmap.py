@@ -36,7 +36,6 @@ from gsffs.data.common import (
     first_existing,
     make_camera,
     pixels,
-    quaternion_rotation,
     read_bytes,
     read_text,
     splits_from_files,
@@ -44,6 +43,7 @@ from gsffs.data.common import (
 from gsffs.data.scene import Scene
 from gsffs.errors import InputError
 from gsffs.geometry import PinholeCamera
+from gsffs.geometry.conventions import quaternion_rotation
 
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 

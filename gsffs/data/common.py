@@ -2,8 +2,8 @@
 
 Bad input is refused by a few shared checks, so every reader says the same thing the same way,
 naming the file (and line) in an InputError: ``read_text`` (missing / not a regular file / not
-UTF-8), ``pixels`` and ``make_camera`` (sizes and focal lengths), ``quaternion_rotation`` and
-``check_pose`` (poses). What is dropped or odd but usable is reported by ``warn``: a line on
+UTF-8), ``pixels`` and ``make_camera`` (sizes and focal lengths), ``geometry.quaternion_rotation``
+and ``check_pose`` (poses). What is dropped or odd but usable is reported by ``warn``: a line on
 stderr, as gsffs's progress lines (``[data] warning: ...``), kept in ``Scene.notes`` too.
 """
 
@@ -20,14 +20,11 @@ from PIL import Image
 
 from gsffs.data.scene import DepthSpec, Scene
 from gsffs.errors import InputError
-from gsffs.geometry import PinholeCamera, quat_wxyz_to_matrix
+from gsffs.geometry import PinholeCamera
 
 # Largest image side accepted: beyond any camera, far below what a negative number written as
 # unsigned becomes (-640 -> 18446744073709550976), which is what it catches.
 MAX_PIXELS = 1 << 20
-# Quaternions are stored unit to a few decimals; within this they are normalised, beyond it
-# the file is taken to be wrong (COLMAP, Cambridge and pseudo-GT lists alike).
-QUATERNION_NORM_TOL = 1e-3
 
 
 class Where(NamedTuple):
@@ -168,26 +165,6 @@ def make_camera(
         w,
         h,
     )
-
-
-def quaternion_rotation(
-    q: object,
-    path: Path | str | None,
-    line: int | None = None,
-    what: str = "",
-    tol: float = QUATERNION_NORM_TOL,
-) -> np.ndarray:
-    """3x3 rotation of a (w, x, y, z) quaternion: refused if non-finite, zero (which would
-    otherwise pass as the identity or NaN) or not of unit norm to ``tol``."""
-    q = np.asarray(q, dtype=np.float64).reshape(-1)
-    if q.shape != (4,) or not np.all(np.isfinite(q)):
-        raise InputError(f"{_lead(what)}quaternion has non-finite values: {q.tolist()}", path, line)
-    norm = float(np.linalg.norm(q))
-    if norm < 1e-12:
-        raise InputError(f"{_lead(what)}quaternion is zero (0 0 0 0): not a rotation", path, line)
-    if abs(norm - 1) > tol:
-        raise InputError(f"{_lead(what)}quaternion norm is {norm:.6f}, not 1", path, line)
-    return quat_wxyz_to_matrix(q / norm)
 
 
 def check_pose(

@@ -36,7 +36,6 @@ from gsffs.data.common import (
     check_pose,
     finite,
     make_camera,
-    quaternion_rotation,
     read_text,
     strip_ext,
     warn,
@@ -44,6 +43,7 @@ from gsffs.data.common import (
 from gsffs.data.scene import DepthSpec, Scene
 from gsffs.errors import InputError
 from gsffs.geometry import PinholeCamera, c2w_opencv_to_w2c_opencv
+from gsffs.geometry.conventions import quaternion_rotation
 
 FOCAL, CX, CY, WIDTH, HEIGHT = 525.0, 320.0, 240.0, 640, 480
 DEPTH_FOCAL = 585.0

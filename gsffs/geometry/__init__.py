@@ -22,7 +22,6 @@ from gsffs.geometry.se3 import (
     se3_log,
 )
 from gsffs.geometry.so3 import (
-    check_rotation,
     matrix_to_quat,
     quat_to_matrix,
     skew,
@@ -36,7 +35,6 @@ __all__ = [
     "c2w_opencv_to_w2c_opencv",
     "c2w_opengl_to_w2c_opencv",
     "camera_center",
-    "check_rotation",
     "invert_pose",
     "invert_transform",
     "left_update",

@@ -6,7 +6,11 @@ NumPy float64 throughout: readers and evaluation work on the CPU in double preci
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+from gsffs.errors import InputError
 
 # Flip y and z: OpenGL camera axes (x right, y up, z backward) <-> OpenCV (x right, y down, z fwd).
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -62,3 +66,29 @@ def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
     from gsffs.geometry.so3 import matrix_to_quat
 
     return matrix_to_quat(torch.as_tensor(np.asarray(r, dtype=np.float64))).numpy()
+
+
+# Quaternions are stored unit to a few decimals; within this they are normalised, beyond it
+# the file is taken to be wrong (COLMAP, Cambridge, pseudo-GT lists and hloc pose files alike).
+QUATERNION_NORM_TOL = 1e-3
+
+
+def quaternion_rotation(
+    q: object,
+    path: str | Path | None,
+    line: int | None = None,
+    what: str = "",
+    tol: float = QUATERNION_NORM_TOL,
+) -> np.ndarray:
+    """3x3 rotation of a (w, x, y, z) quaternion: refused if non-finite, zero (which would
+    otherwise pass as the identity or NaN) or not of unit norm to ``tol``."""
+    lead = f"{what}: " if what else ""
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise InputError(f"{lead}quaternion has non-finite values: {q.tolist()}", path, line)
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-12:
+        raise InputError(f"{lead}quaternion is zero (0 0 0 0): not a rotation", path, line)
+    if abs(norm - 1) > tol:
+        raise InputError(f"{lead}quaternion norm is {norm:.6f}, not 1", path, line)
+    return quat_wxyz_to_matrix(q / norm)

@@ -10,7 +10,7 @@ import numpy as np
 
 from gsffs.atomic import write_text_atomic
 from gsffs.errors import InputError
-from gsffs.geometry.conventions import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from gsffs.geometry.conventions import matrix_to_quat_wxyz, quaternion_rotation
 
 
 def read_poses(path: str | Path) -> dict[str, np.ndarray]:
@@ -36,13 +36,10 @@ def read_poses(path: str | Path) -> dict[str, np.ndarray]:
             raise InputError(f"non-numeric pose value in {raw!r}", path, lineno) from None
         if not np.all(np.isfinite(values)):
             raise InputError(f"non-finite pose value in {raw!r}", path, lineno)
-        qnorm = np.linalg.norm(values[:4])
-        if abs(qnorm - 1) > 1e-3:
-            raise InputError(f"quaternion norm is {qnorm:.6f}, not 1", path, lineno)
         if parts[0] in poses:
             raise InputError(f"image {parts[0]!r} appears twice", path, lineno)
         w2c = np.eye(4)
-        w2c[:3, :3] = quat_wxyz_to_matrix(values[:4])
+        w2c[:3, :3] = quaternion_rotation(values[:4], path, lineno)
         w2c[:3, 3] = values[4:]
         poses[parts[0]] = w2c
     return poses

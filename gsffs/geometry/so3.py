@@ -7,10 +7,7 @@ finite at exactly zero rotation (the unused branch never sees a 0/0).
 
 from __future__ import annotations
 
-import numpy as np
 import torch
-
-from gsffs.errors import InputError
 
 # Below this squared angle the Taylor expansions are used (error < 1e-12 in float64).
 _SMALL_ANGLE2 = 1e-6
@@ -143,17 +140,3 @@ def so3_log(r: torch.Tensor) -> torch.Tensor:
     factor_big = 2 * torch.atan2(s, w) / s
     factor_small = 2 / w - 2 * s2 / (3 * w**3)
     return torch.where(small, factor_small, factor_big)[..., None] * v
-
-
-def check_rotation(r: np.ndarray, where: str, tol: float = 1e-4) -> None:
-    """Raise InputError naming ``where`` unless r is orthonormal with det +1 to ``tol``."""
-    r = np.asarray(r, dtype=np.float64)
-    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
-        raise InputError(f"{where}: rotation must be a finite 3x3 matrix, got {r.tolist()}")
-    ortho = np.abs(r.T @ r - np.eye(3)).max()
-    det = np.linalg.det(r)
-    if ortho > tol or abs(det - 1) > tol:
-        raise InputError(
-            f"{where}: not a rotation (|R^T R - I| = {ortho:.2e}, det = {det:.6f}; "
-            f"tolerance {tol:g})"
-        )
