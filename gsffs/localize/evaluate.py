@@ -29,6 +29,7 @@ METRIC_LADDER = [
     (0.5, 5.0),
     (5.0, 10.0),
 ]
+LOG_FLOOR = 1e-4  # the error curves' smallest value (cm, % or deg)
 RELATIVE_LADDER = [(0.005, 0.5), (0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.1, 10.0)]
 
 
@@ -203,6 +204,8 @@ def plot_cumulative(reports: Mapping[str, dict], path: str | Path) -> None:
         t = np.sort([q["t_err_cm"] if metric else q["t_rel"] * 100 for q in r["per_query"]])
         rot = np.sort([q["r_err"] for q in r["per_query"]])
         frac = np.arange(1, n + 1) / max(n, 1)
+        # A log axis cannot show an exact 0 (a perfect estimate): draw it at the floor.
+        t, rot = np.maximum(t, LOG_FLOOR), np.maximum(rot, LOG_FLOOR)
         axes[0].step(t, frac, where="post", label=name)
         axes[1].step(rot, frac, where="post", label=name)
     first = next(iter(reports.values()))
