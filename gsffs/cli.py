@@ -437,7 +437,6 @@ def _evaluate_arguments(p: argparse.ArgumentParser) -> None:
 def evaluate(args: argparse.Namespace) -> int:
     from gsffs.atomic import FIGURE_FORMATS, write_json_atomic
     from gsffs.data import load_scene
-    from gsffs.errors import InputError
     from gsffs.geometry import read_poses
     from gsffs.localize.evaluate import (
         evaluate_poses,
@@ -515,9 +514,6 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _query_indices(scene, args) -> list[int]:
-    from pathlib import Path
-
-    from gsffs.errors import InputError
 
     if args.images:
         path = Path(args.images)
@@ -783,13 +779,11 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
     _privacy_audit_arguments,
 )
 def privacy_audit(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from gsffs.audit.config import AUDIT_PROFILES
     from gsffs.audit.family import build_family
     from gsffs.audit.protocol import run_audit
     from gsffs.configs import apply_overrides, parse_set_args
-    from gsffs.errors import InputError
     from gsffs.outputs import check_output_folder
 
     cfg = apply_overrides(AUDIT_PROFILES[args.profile], parse_set_args(args.overrides))
