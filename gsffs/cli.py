@@ -514,7 +514,6 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _query_indices(scene, args) -> list[int]:
-
     if args.images:
         path = Path(args.images)
         if not path.is_file():
@@ -779,7 +778,6 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
     _privacy_audit_arguments,
 )
 def privacy_audit(args: argparse.Namespace) -> int:
-
     from gsffs.audit.config import AUDIT_PROFILES
     from gsffs.audit.family import build_family
     from gsffs.audit.protocol import run_audit
