@@ -15,5 +15,5 @@ if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
   "$VPY" -m pip install -q torch==2.13.0
 fi
 echo "[setup] installing gsffs (editable) and its dependencies"
-"$VPY" -m pip install -q -e ".[dev,dinov2]"
+"$VPY" -m pip install -q -e ".[dev,dinov2,viewer,serve]"
 "$VPY" -c "import gsffs, torch, numba, pycolmap; print('[setup] ok: gsffs', gsffs.__version__, '| torch', torch.__version__, '| numba', numba.__version__, '| pycolmap', pycolmap.__version__)"
