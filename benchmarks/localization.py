@@ -163,7 +163,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         build_structure_map,
         localize_structure,
     )
-    from gsffs.model.scene_file import export_private, load_model
+    from gsffs.model.scene_file import MapViews, export_private, load_model
 
     t_start = time.perf_counter()
     out = Path(args.out)
@@ -189,7 +189,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     n = len(queries)
 
     private_path = out / "private_scene.safetensors"
-    storage = export_private(model, private_path)
+    storage = export_private(model, private_path, MapViews.from_scene(scene))
     full_bytes = storage["full_scene_bytes"]
     methods: dict[str, dict] = {}
     reports: dict[str, dict] = {}
@@ -281,7 +281,9 @@ def benchmark(args: argparse.Namespace) -> dict:
         # handed over as pairs so a --structure-downscale scene gets the very same images.
         k = scfg.top_k
         pairs = {
-            scene.names[i]: [scene.names[j] for j in feature.retrieve(scene.load_image(i), k)]
+            scene.names[i]: [
+                scene.names[feature.mapping[j]] for j in feature.retrieve(scene.load_image(i), k)
+            ]
             for i in queries
         }
     sdown = downscale if args.structure_downscale is None else args.structure_downscale

@@ -481,13 +481,27 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model", required=True, help="run folder, scene.safetensors, or a private scene"
     )
-    p.add_argument("--data", required=True, help="scene with the query (and mapping) images")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="scene with the query (and mapping) images; not needed with --query-labels and a "
+        "private scene that holds its mapping views",
+    )
     _add_format_option(p)
     p.add_argument("--split", default="query", help="queries: the images of this split")
     p.add_argument("--images", default=None, metavar="LIST", help="or: a file of image names")
+    p.add_argument(
+        "--query-labels",
+        default=None,
+        metavar="DIR",
+        help="privacy mode: localize the label files in DIR (from gsffs query-labels: what a "
+        "client sends) instead of query images",
+    )
     from gsffs.localize.config import LOCALIZE_PROFILES, MODES
 
-    p.add_argument("--mode", default="feature", choices=MODES)
+    p.add_argument(
+        "--mode", default=None, choices=MODES, help="default: feature (privacy with --query-labels)"
+    )
     p.add_argument(
         "--profile",
         default="cpu",
@@ -540,7 +554,12 @@ def localize(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
     from gsffs.geometry import read_poses, write_poses
     from gsffs.localize.config import LOCALIZE_PROFILES
-    from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
+    from gsffs.localize.pipeline import (
+        Localizer,
+        initial_poses,
+        localize_label_queries,
+        localize_queries,
+    )
     from gsffs.localize.retrieval import read_pairs
     from gsffs.model.scene_file import load_model
     from gsffs.outputs import check_output_file
@@ -550,39 +569,72 @@ def localize(args: argparse.Namespace) -> int:
     json_file = out.with_suffix(".json")
     if len({out, init_file, json_file}) < 3:
         raise InputError("the pose file must not end in .json: the timing JSON goes beside it", out)
-    inputs = [args.model, args.data, args.images, args.pairs, args.init_poses]
+    inputs = [args.model, args.data, args.images, args.pairs, args.init_poses, args.query_labels]
     for path, what in ((out, "pose file"), (init_file, "initial-pose file"), (json_file, "JSON")):
         check_output_file(path, inputs, what=what)
+    mode = args.mode or ("privacy" if args.query_labels else "feature")
+    if args.query_labels and mode != "privacy":
+        raise InputError(f"label maps localize in privacy mode, not --mode {mode}")
+    if args.query_labels and args.workers > 1:
+        raise InputError("--workers does not apply to --query-labels (one process)")
+    if args.data is None and not args.query_labels:
+        raise InputError("give --data (the scene with the query images) or --query-labels")
     model = load_model(args.model)
     downscale = model.downscale if args.downscale is None else args.downscale
-    scene = load_scene(args.data, format=args.format, downscale=downscale)
-    queries = _query_indices(scene, args)
+    scene = None
+    if args.data is not None:
+        scene = load_scene(args.data, format=args.format, downscale=downscale)
+    if args.query_labels:
+        label_files = _query_label_files(args.query_labels, scene)
+        names = [q.name for q in label_files]
+    else:
+        queries = _query_indices(scene, args)
+        names = [scene.names[i] for i in queries]
     cfg = apply_overrides(LOCALIZE_PROFILES[args.profile], parse_set_args(args.overrides))
     settings = {
-        "mode": args.mode,
+        "mode": mode,
         "profile": args.profile,
         "config": dataclasses.asdict(cfg),
         "model": str(args.model),
         "data": str(args.data),
+        "query_labels": str(args.query_labels),
     }
     poses: dict[str, object] = {}
     records: dict[str, dict] = {}
     if args.resume:
         poses, records = _finished_queries(out, json_file, settings)
-    names = [scene.names[i] for i in queries]
-    todo = [i for i in queries if scene.names[i] not in poses]
-    localizer = Localizer(model, scene, args.mode, cfg)
+    localizer = Localizer(model, scene, mode, cfg)
     pairs = init = None
     if args.pairs:
-        mapping = [scene.names[i] for i in localizer.mapping]
-        pairs = read_pairs(args.pairs, [scene.names[i] for i in queries], mapping)
+        if scene is None:
+            raise InputError("a pairs file names mapping images: give --data too", args.pairs)
+        mapping = [scene.names[i] for i in scene.split("mapping") or range(len(scene))]
+        pairs = read_pairs(args.pairs, names, mapping)
     if args.init_poses:
         init = read_poses(args.init_poses)
-    starts = initial_poses(localizer, todo, pairs, init)
+    if args.query_labels:
+        todo_labels = [q for q in label_files if q.name not in poses]
+        label_starts = None
+        if pairs is not None or init is not None:
+            label_starts = {
+                q.name: _label_starts(q.name, scene, pairs, init, args) for q in todo_labels
+            }
+        else:  # retrieval, recorded as the initial pose
+            label_starts = {
+                q.name: [localizer.views.w2c[j] for j in localizer.retrieve_labels(q, cfg.top_k)]
+                for q in todo_labels
+            }
+        todo_names = [q.name for q in todo_labels]
+        new_starts = {n: label_starts[n][0] for n in todo_names}
+    else:
+        todo = [i for i in queries if scene.names[i] not in poses]
+        starts = initial_poses(localizer, todo, pairs, init)
+        todo_names = [scene.names[i] for i in todo]
+        new_starts = {scene.names[i]: starts[i][0] for i in todo}
     starts_first = {}
     if args.resume and init_file.is_file():
         starts_first = read_poses(init_file)
-    starts_first.update({scene.names[i]: starts[i][0] for i in todo})
+    starts_first.update(new_starts)
 
     def write_outputs() -> None:
         # Query order, finished ones only: every write leaves complete, consistent files.
@@ -599,32 +651,40 @@ def localize(args: argparse.Namespace) -> int:
             },
         )
 
-    def on_result(i: int, w2c, info: dict) -> None:
-        poses[scene.names[i]], records[scene.names[i]] = w2c, info
+    def on_result(name: str, w2c, info: dict) -> None:
+        poses[name], records[name] = w2c, info
         write_outputs()
 
-    if len(todo) < len(queries):
+    if len(todo_names) < len(names):
         print(
-            f"[localize] resuming: {len(queries) - len(todo)} of {len(queries)} queries already "
-            f"in {out}",
+            f"[localize] resuming: {len(names) - len(todo_names)} of {len(names)} queries "
+            f"already in {out}",
             file=sys.stderr,
         )
-    worker_args = {
-        "model": str(args.model),
-        "data": str(args.data),
-        "format": args.format,
-        "downscale": downscale,
-    }
     try:
-        localize_queries(
-            localizer,
-            todo,
-            starts,
-            args.workers,
-            worker_args,
-            progress=not args.quiet,
-            on_result=on_result,
-        )
+        if args.query_labels:
+            localize_label_queries(
+                localizer,
+                todo_labels,
+                label_starts,
+                progress=not args.quiet,
+                on_result=on_result,
+            )
+        else:
+            localize_queries(
+                localizer,
+                todo,
+                starts,
+                args.workers,
+                {
+                    "model": str(args.model),
+                    "data": str(args.data),
+                    "format": args.format,
+                    "downscale": downscale,
+                },
+                progress=not args.quiet,
+                on_result=lambda i, w2c, info: on_result(scene.names[i], w2c, info),
+            )
     except KeyboardInterrupt:
         done = sum(n in poses for n in names)
         print(
@@ -636,10 +696,53 @@ def localize(args: argparse.Namespace) -> int:
     write_outputs()
     secs = [records[n]["seconds"] for n in names]
     print(
-        f"localized {len(names)} queries ({args.mode}) in {sum(secs):.0f} s "
+        f"localized {len(names)} queries ({mode}) in {sum(secs):.0f} s "
         f"({sum(secs) / max(len(secs), 1):.1f} s per query) -> {out}"
     )
     return 0
+
+
+def _query_label_files(folder: str, scene) -> list:
+    """The label files of a folder (``*.labels.safetensors``, recursively, in name order),
+    each with its query's name and intrinsics (from the file, else from ``scene``)."""
+    import dataclasses
+
+    from gsffs.localize.query import load_query_labels
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise InputError("no such folder of query label files", root)
+    files = sorted(root.rglob("*.labels.safetensors"))
+    if not files:
+        raise InputError("holds no query label files (*.labels.safetensors)", root)
+    out, seen = [], {}
+    for f in files:
+        q = load_query_labels(f)
+        name = q.name or str(f.relative_to(root))[: -len(".labels.safetensors")]
+        if name in seen:
+            raise InputError(f"query {name!r} is also in {seen[name]}", f)
+        seen[name] = f
+        camera = q.camera
+        if camera is None:
+            if scene is None or name not in scene.names:
+                raise InputError(
+                    "the label file holds no intrinsics; give --data with this query", f
+                )
+            camera = scene.cameras[scene.index(name)]
+        out.append(dataclasses.replace(q, name=name, camera=camera))
+    return out
+
+
+def _label_starts(name: str, scene, pairs, init, args) -> list:
+    if init is not None:
+        if name not in init:
+            raise InputError(
+                f"the initial-pose file has no pose for query {name!r}", args.init_poses
+            )
+        return [init[name]]
+    if name not in pairs:
+        raise InputError(f"the pairs file has no database image for query {name!r}", args.pairs)
+    return [scene.w2c[scene.index(n)] for n in pairs[name]]
 
 
 def _finished_queries(out: Path, json_file: Path, settings: dict) -> tuple[dict, dict]:
@@ -698,7 +801,8 @@ def query_labels_cmd(args: argparse.Namespace) -> int:
     stems = output_stems([scene.names[i] for i in queries])
     for i in queries:
         path = Path(args.out) / f"{stems[scene.names[i]]}.labels.safetensors"
-        save_query_labels(path, query_labels(model.encoders, scene.load_image(i)))
+        q = query_labels(model.encoders, scene.load_image(i), scene.cameras[i], scene.names[i])
+        save_query_labels(path, q)
     print(f"wrote the label maps of {len(queries)} queries to {args.out}")
     return 0
 
@@ -707,6 +811,17 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
     p.add_argument("--out", required=True, help="private scene file to write (.safetensors)")
     p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="the scene it was trained on, whose mapping cameras (poses and intrinsics, no "
+        "image) the private scene stores so that localization needs no data folder (default: "
+        "the folder the model records)",
+    )
+    _add_format_option(p)
+    p.add_argument(
+        "--no-views", action="store_true", help="store no mapping cameras (geometry and labels)"
+    )
 
 
 @command(
@@ -715,7 +830,8 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     _export_private_arguments,
 )
 def export_private_cmd(args: argparse.Namespace) -> int:
-    from gsffs.model.scene_file import export_private, resolve_model_path
+    from gsffs.data import load_scene
+    from gsffs.model.scene_file import MapViews, export_private, resolve_model_path
     from gsffs.outputs import check_output_file
 
     check_output_file(
@@ -723,13 +839,25 @@ def export_private_cmd(args: argparse.Namespace) -> int:
     )
     if Path(args.out).suffix != ".safetensors":
         raise InputError("a private scene file must end in .safetensors", args.out)
-    report = export_private(full_model(args.model, "gsffs export-private"), args.out)
+    model = full_model(args.model, "gsffs export-private")
+    views = None
+    if not args.no_views:
+        data = args.data or model.meta.get("data")
+        if not data or data == "None" or not Path(data).exists():
+            raise InputError(
+                f"the model's training data {data!r} is not here: give --data (the mapping "
+                "cameras go into the private scene) or --no-views",
+                args.model,
+            )
+        views = MapViews.from_scene(load_scene(data, format=args.format, downscale=model.downscale))
+    report = export_private(model, args.out, views)
     mib = 1024 * 1024
     print(
         f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "
         f"{report['private_scene_bytes'] / mib:.2f} MiB (geometry + labels "
-        f"{report['private_geometry_and_labels_bytes'] / mib:.2f} MiB, encoders "
-        f"{report['encoder_bytes'] / mib:.2f} MiB); "
+        f"{report['private_geometry_and_labels_bytes'] / mib:.2f} MiB, mapping cameras "
+        f"{report['view_bytes'] / mib:.3f} MiB, encoders {report['encoder_bytes'] / mib:.2f} "
+        "MiB); "
         f"full scene {report['full_scene_bytes'] / mib:.2f} MiB"
     )
     return 0

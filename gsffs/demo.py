@@ -26,7 +26,7 @@ from gsffs.geometry import write_poses
 from gsffs.localize.config import LOCALIZE_PROFILES
 from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
 from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
-from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.nvs import render_split
 from gsffs.train.trainer import Trainer
@@ -55,7 +55,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     say("[demo] 3/5 exporting the private scene")
     private_path = out / "private_scene.safetensors"
-    storage = export_private(model, private_path)
+    storage = export_private(model, private_path, MapViews.from_scene(scene))
     private = PrivateScene.load(private_path)
 
     say("[demo] 4/5 localizing the queries (retrieval, then refinement)")

@@ -24,7 +24,7 @@ from gsffs.data import load_scene
 from gsffs.data.synthetic_room import trajectory
 from gsffs.errors import InputError
 from gsffs.geometry import camera_center
-from gsffs.model.scene_file import SceneModel, export_private
+from gsffs.model.scene_file import MapViews, SceneModel, export_private
 from gsffs.train.trainer import Trainer
 
 torch.set_num_threads(1)
@@ -111,10 +111,17 @@ def test_split_of_a_loop_is_disjoint_and_leaves_a_gap():
 def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
     model = SceneModel.load(runs[0])
     path = tmp_path / "private.safetensors"
-    export_private(model, path)
+    views = MapViews.from_scene(load_scene(model.meta["data"]))
+    export_private(model, path, views)
     clean = audit_private_file(path)
     assert clean["ok"], clean["problems"]
     assert clean["bytes_per_gaussian"] == 52  # 3 + 3 + 4 + 1 floats and 2 int32 labels
+    # every byte of the file is in a class: geometry, labels, views, encoders, the header
+    classes = clean["byte_classes"]
+    assert set(classes) == {"geometry", "labels", "views", "encoders", "metadata"}
+    assert sum(c["bytes"] for c in classes.values()) == path.stat().st_size
+    assert classes["views"]["bytes"] == len(views) * (16 + 6) * 8
+    assert classes["geometry"]["bytes"] == 44 * model.splats().means.shape[0]
     tensors, meta = load_checkpoint(path)
     full, _ = load_checkpoint(model.path)
 
@@ -125,6 +132,7 @@ def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
 
     colours = tampered("colours", {"sh_dc": full["gaussians.sh_dc"]})
     assert not colours["ok"] and colours["forbidden_tensors"] == ["sh_dc"]
+    assert colours["byte_classes"]["other"]["bytes"] == full["gaussians.sh_dc"].numel() * 4
     # An encoders.* name passes allowed_tensor; the encoder config check still catches it.
     hidden = tampered("hidden", {"encoders.colours": full["gaussians.sh_dc"]})
     assert not hidden["ok"] and not hidden["forbidden_tensors"]
@@ -136,6 +144,9 @@ def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
     assert "source_model" not in meta  # no file path of the full model leaks
     leaky = tampered("leaky", {}, {**meta, "source_model": str(model.path)})
     assert not leaky["ok"] and any("metadata" in msg for msg in leaky["problems"])
+    # image-like data under a view name: the schema's shapes refuse it
+    photo = tampered("photo", {"views.w2c": torch.rand(len(views), 60, 80)})
+    assert not photo["ok"] and any("views.w2c" in msg for msg in photo["problems"])
 
 
 # ---- the protocol ----------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from synthetic import make_scene, small_joint_config
 from gsffs import cli
 from gsffs.data import load_scene
 from gsffs.geometry import read_poses, write_poses
-from gsffs.model.scene_file import SceneModel, export_private
+from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
 from gsffs.train.nvs import output_stems
 from gsffs.train.trainer import Trainer
 
@@ -313,3 +313,43 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
     assert len(files) == 2
     q = load_query_labels(files[0])
     assert set(q.labels) == {"coarse", "fine"} and q.labels["fine"].shape == (q.height, q.width)
+    assert q.name in load_scene(run["data"]).names and q.camera is not None
+
+    # A server's view: the private scene with its mapping cameras and the label files, no
+    # data folder; the poses are those of privacy localization of the query images.
+    private = tmp_path / "served.safetensors"
+    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", private)
+    assert rc == 0, err
+    assert len(PrivateScene.load(private).views) == len(load_scene(run["data"]).split("mapping"))
+    served, from_images = tmp_path / "served.txt", tmp_path / "images.txt"
+    rc, err = _main(
+        capsys, "localize", "--model", private, "--query-labels", out, "--out", served, *FAST
+    )
+    assert rc == 0, err
+    rc, err = _main(
+        capsys, "localize", "--model", run["run"], "--data", run["data"], "--mode", "privacy",
+        "--out", from_images, *FAST,
+    )  # fmt: skip
+    assert rc == 0, err
+    a, b = read_poses(served), read_poses(from_images)
+    assert list(a) == list(b) and len(a) == 2
+    for name in a:
+        np.testing.assert_allclose(a[name], b[name], atol=1e-6)
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cases = [
+        (["--model", private, "--query-labels", out, "--mode", "feature"], "privacy mode"),
+        (["--model", private], "--query-labels"),
+        (["--model", run["private"], "--query-labels", out], "holds no mapping views"),
+        (["--model", private, "--query-labels", empty], "no query label files"),
+        (["--model", private, "--query-labels", out, "--workers", "2"], "--workers"),
+    ]
+    for argv, words in cases:
+        rc, err = _main(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)
+        _one_line_error(rc, err, words)
+    rc, err = _main(
+        capsys, "export-private", "--model", run["run"], "--out", tmp_path / "p.safetensors",
+        "--data", tmp_path / "nowhere",
+    )  # fmt: skip
+    _one_line_error(rc, err, "--no-views")

@@ -14,9 +14,10 @@ from synthetic import PIPELINE_SCENE, PIPELINE_TRAINING, make_scene, perturb_pos
 from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.errors import InputError
+from gsffs.geometry.conventions import camera_center
 from gsffs.localize.config import LOCALIZE_PROFILES
 from gsffs.localize.pipeline import Localizer, localize_queries
-from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
+from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
@@ -49,7 +50,7 @@ def trained(tmp_path_factory, one_numba_thread):
     scene = load_scene(data)
     Trainer(scene, cfg, root / "run").train(progress=False)
     model = SceneModel.load(root / "run")
-    export_private(model, root / "private.safetensors")
+    export_private(model, root / "private.safetensors", MapViews.from_scene(scene))
     return scene, model, PrivateScene.load(root / "private.safetensors")
 
 
@@ -163,13 +164,48 @@ def test_label_maps_are_what_the_client_sends(trained, tmp_path):
         assert back.labels.keys() == q.labels.keys()
         for lv in q.labels:
             np.testing.assert_array_equal(back.labels[lv], q.labels[lv])
-        start = scene.w2c[loc.retrieve_labels(back, 1)[0]]
+        start = loc.views.w2c[loc.retrieve_labels(back, 1)[0]]
         from_labels, _ = loc.localize_labels(back, scene.cameras[i], [start])
         from_image, _ = loc.localize(i, [start])
         np.testing.assert_allclose(from_labels.w2c, from_image.w2c, atol=1e-9)
         # the retrieved view is one of the two mapping cameras nearest to the query
-        mapping = loc.mapping
-        nearest = sorted(mapping, key=lambda j: np.linalg.norm(centers[j] - centers[i]))[:2]
+        view_centers = camera_center(loc.views.w2c)
+        nearest = np.argsort(np.linalg.norm(view_centers - centers[i], axis=1))[:2]
         assert loc.retrieve_labels(back, 1)[0] in nearest
     with pytest.raises(InputError, match="computed from a"):
         loc.label_levels(q, scene.cameras[0].at_stride(2))
+
+
+def test_the_private_file_alone_localizes_label_maps(trained, tmp_path):
+    """What a privacy server holds: the private file (with its mapping views) and nothing of
+    the scene. Label files that carry their query's name and intrinsics localize to the same
+    poses as privacy localization of the query images in the full scene."""
+    from gsffs.localize.pipeline import initial_poses
+    from gsffs.localize.query import load_query_labels, query_labels, save_query_labels
+
+    scene, model, private = trained
+    assert private.views is not None and len(private.views) == len(scene.split("mapping"))
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    server = Localizer(private, None, "privacy", cfg, n_threads=1)
+    full = Localizer(model, scene, "privacy", cfg, n_threads=1)
+    queries = scene.split("query")
+    starts = initial_poses(full, queries)
+    for i in queries:
+        path = tmp_path / f"{i}.labels.safetensors"
+        image = scene.load_image(i)
+        save_query_labels(path, query_labels(private.encoders, image, scene.cameras[i], "q/a.png"))
+        q = load_query_labels(path)
+        assert q.name == "q/a.png" and q.camera == scene.cameras[i]
+        best, info = server.localize_labels(q)
+        np.testing.assert_array_equal(best.w2c, full.localize(i, starts[i])[0].w2c)
+        assert info["name"] == "query" and info["status"]
+    with pytest.raises(InputError, match="has no scene"):
+        server.localize(queries[0], starts[queries[0]])
+    with pytest.raises(InputError, match="no intrinsics"):
+        server.localize_labels(dataclasses.replace(q, camera=None))
+    # a private file without the views needs the scene's data folder
+    export_private(model, tmp_path / "no_views.safetensors")
+    bare = PrivateScene.load(tmp_path / "no_views.safetensors")
+    assert bare.views is None
+    with pytest.raises(InputError, match="holds no mapping views"):
+        Localizer(bare, None, "privacy", cfg)

@@ -149,6 +149,20 @@ def _header(**entries: str) -> Callable:
 
 _ENC_W = "encoders.fine.convs.0.weight"  # [16, 3, 3, 3]
 
+
+def _views(w2c=None, intrinsics=None, distance: object = 2.0) -> Callable:
+    """Add mapping views (3 cameras), optionally wrong in one part."""
+
+    def edit(t: dict, m: dict) -> None:
+        t["views.w2c"] = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1) if w2c is None else w2c
+        k = torch.tensor([[50.0, 50.0, 12.0, 8.0, 24.0, 16.0]], dtype=torch.float64).repeat(3, 1)
+        t["views.intrinsics"] = k if intrinsics is None else intrinsics
+        if distance is not None:
+            m["median_camera_distance"] = distance
+
+    return edit
+
+
 # fmt: off
 # (a table: one corruption per row)
 CASES = [
@@ -180,6 +194,19 @@ CASES = [
        id="p-extra-encoder-name"),
     _T(PRIVATE, _set(_ENC_W, lambda x: torch.zeros(16, 3, 5, 5)), f"'{_ENC_W}'",
        "shape [16, 3, 5, 5], expected [16, 3, 3, 3]", id="p-encoder-shape"),
+    _T(PRIVATE, _views(distance=None), "mapping views need all of", id="p-views-partial"),
+    _T(PRIVATE, _views(intrinsics=torch.ones(3, 4, dtype=torch.float64)), "'views.intrinsics'",
+       "[M, 6]", id="p-views-intrinsics-shape"),
+    _T(PRIVATE, _views(intrinsics=torch.ones(2, 6, dtype=torch.float64)), "'views.intrinsics'",
+       "M = 3", id="p-views-count-mismatch"),
+    _T(PRIVATE, _views(w2c=torch.diag(torch.tensor([2.0, 2, 2, 1], dtype=torch.float64))
+       .repeat(3, 1, 1)), "'views.w2c'", "no rotation", id="p-views-not-rigid"),
+    _T(PRIVATE, _views(w2c=torch.eye(4, dtype=torch.float64).repeat(3, 1, 1) * 1.0
+       + torch.nn.functional.pad(torch.ones(3, 1, 4, dtype=torch.float64), (0, 0, 3, 0))),
+       "'views.w2c'", "last row", id="p-views-last-row"),
+    _T(PRIVATE, _views(w2c=torch.rand(3, 60, 80, dtype=torch.float64)), "'views.w2c'",
+       "[M, 4, 4]", id="p-views-image-shaped"),
+    _T(PRIVATE, _views(distance=-1.0), "'median_camera_distance'", id="p-views-distance"),
     # -- private scene: values
     _T(PRIVATE, _set("geometry.means", _at((3, 1), float("nan"))), "'geometry.means'", "NaN or Inf",
        id="p-nan-means"),

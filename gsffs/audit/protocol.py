@@ -411,9 +411,10 @@ def markdown_report(report: dict, out: Path) -> str:
         problems += [f"- `{name}`: {msg}" for msg in pr["problems"]]
     lines.append("")
     lines.append(
-        "The check: only geometry, one integer label per Gaussian per level and the query-side "
-        "encoders (gsffs.model.scene_file.allowed_private_tensor), encoder tensors matching the "
-        "stored encoder config, per-Gaussian shapes and label ranges."
+        "The check: every byte of the private file is geometry, one integer label per Gaussian "
+        "per level, the mapping cameras' poses and intrinsics, the query-side encoder weights "
+        "or the header (gsffs.model.scene_file.BYTE_CLASSES), and the file passes the private "
+        "scene's schema (gsffs.model.scene_file.validate_private)."
     )
     if problems:
         lines += ["", "Problems:", *problems]

@@ -1,9 +1,12 @@
-"""Storage audit: what a private scene file holds, and what it costs beside the full scene.
+"""Storage audit: what a private scene file holds, class by class, and what it costs beside
+the full scene.
 
-The check reuses the private scene's own rule (``gsffs.model.scene_file.allowed_private_tensor``
-with the levels its metadata names), then adds what that rule leaves open: the file's kind,
-encoder tensors that the stored encoder config does not define (an ``encoders.*`` name can
-hide anything), per-Gaussian shapes and label ranges.
+Every byte of a private file belongs to a class of ``gsffs.model.scene_file.BYTE_CLASSES``
+(geometry, labels, mapping views, query-side encoder weights) or to the safetensors header
+(the metadata, ``PRIVATE_META_KEYS`` only). The check is the loader's own schema
+(``validate_private``: each tensor's presence, dtype, shape and values, the encoder tensors
+against the module their config builds, no tensor or metadata key beyond the schema), so the
+audit passes exactly the files ``PrivateScene.load`` accepts; anything else fails, named.
 """
 
 from __future__ import annotations
@@ -14,12 +17,12 @@ import torch
 
 from gsffs.checkpoint import load_checkpoint
 from gsffs.errors import InputError
-from gsffs.model.encoders import FeatureEncoders
 from gsffs.model.scene_file import (
-    GEOMETRY_KEYS,
+    BYTE_CLASSES,
     PRIVATE_KIND,
-    PRIVATE_META_KEYS,
-    allowed_private_tensor,
+    byte_class,
+    bytes_by_class,
+    validate_private,
 )
 
 
@@ -33,61 +36,54 @@ def _header_bytes(path: Path) -> int:
 
 
 def audit_private_file(path: str | Path) -> dict:
-    """Inventory of a private scene file and the problems found (``ok`` when there are none)."""
+    """Inventory of a private scene file by byte class, and the problems found (``ok`` when
+    there are none)."""
     path = Path(path)
     tensors, meta = load_checkpoint(path)
     problems: list[str] = []
+    levels = [str(lv) for lv in meta.get("levels", []) if isinstance(lv, str)]
     if meta.get("kind") != PRIVATE_KIND:
         problems.append(f"kind is {meta.get('kind')!r}, not {PRIVATE_KIND!r}")
-    extra_meta = sorted(set(meta) - set(PRIVATE_META_KEYS))
-    if extra_meta:
-        problems.append(f"metadata a private scene must not hold: {extra_meta}")
-    levels = [str(lv) for lv in meta.get("levels", [])]
-    if not levels:
-        problems.append("the metadata names no levels")
+    else:
+        try:
+            validate_private(tensors, meta, path)
+        except InputError as exc:
+            problems.append(str(exc))
     inventory = [
         {
             "name": k,
+            "class": byte_class(k, levels) or "other",
             "dtype": str(t.dtype).replace("torch.", ""),
             "shape": list(t.shape),
             "bytes": _nbytes(t),
-            "allowed": allowed_private_tensor(k, levels),
         }
         for k, t in sorted(tensors.items())
     ]
-    forbidden = [row["name"] for row in inventory if not row["allowed"]]
-    if forbidden:
+    forbidden = [row["name"] for row in inventory if row["class"] == "other"]
+    if forbidden and not problems:  # the schema refuses them too; said here in any case
         problems.append(f"tensors a private scene must not hold: {forbidden}")
-    missing = [k for k in (*GEOMETRY_KEYS, *(f"labels.{lv}" for lv in levels)) if k not in tensors]
-    if missing:
-        problems.append(f"missing tensors: {missing}")
-
-    n = int(meta.get("num_gaussians", -1))
-    for k in GEOMETRY_KEYS:
-        if k in tensors and tensors[k].shape[0] != n:
-            problems.append(f"{k} has {tensors[k].shape[0]} rows, the metadata says {n} Gaussians")
-    k_classes = int(meta.get("num_classes", 0))
-    for lv in levels:
-        lab = tensors.get(f"labels.{lv}")
-        if lab is None:
-            continue
-        if lab.dim() != 1 or lab.shape[0] != n or lab.is_floating_point():
-            problems.append(
-                f"labels.{lv} must be [N] integers, is {list(lab.shape)} {lab.dtype} "
-                "(more than one label per Gaussian carries appearance)"
-            )
-        elif lab.numel() and (int(lab.min()) < 0 or int(lab.max()) >= k_classes):
-            problems.append(f"labels.{lv} out of range [0, {k_classes})")
-
-    # An encoders.* name passes allowed_private_tensor; only the encoders' state dict may use it.
-    enc = {k[len("encoders.") :]: v for k, v in tensors.items() if k.startswith("encoders.")}
-    try:
-        FeatureEncoders.from_tensors(meta.get("encoders", {}), enc)
-    except InputError as exc:
-        problems.append(f"encoder tensors do not match the stored encoder config: {exc}")
-
+    by_class = bytes_by_class(tensors, levels)
     size = path.stat().st_size
-    geo_labels = sum(r["bytes"] for r in inventory if not r["name"].startswith("encoders."))
+    header = _header_bytes(path)
+    classes = {
+        cls: {
+            "what": BYTE_CLASSES.get(cls, "not allowed in a private scene"),
+            "bytes": by_class.get(cls, 0),
+            "tensors": sum(row["class"] == cls for row in inventory),
+        }
+        for cls in by_class
+    }
+    classes["metadata"] = {
+        "what": "the safetensors header: tensor names, shapes and the metadata keys "
+        + ", ".join(sorted(meta)),
+        "bytes": header,
+        "tensors": 0,
+    }
+    unaccounted = size - sum(c["bytes"] for c in classes.values())
+    if unaccounted:
+        problems.append(f"{unaccounted} bytes of the file belong to no tensor nor the header")
+    n = int(meta.get("num_gaussians", -1)) if isinstance(meta.get("num_gaussians"), int) else -1
+    per_gaussian = by_class["geometry"] + by_class["labels"]
     return {
         "path": str(path),
         "ok": not problems,
@@ -96,11 +92,13 @@ def audit_private_file(path: str | Path) -> dict:
         "levels": levels,
         "num_gaussians": n,
         "file_bytes": size,
-        "header_bytes": _header_bytes(path),
+        "header_bytes": header,
         "metadata_keys": sorted(meta),
-        "geometry_and_labels_bytes": geo_labels,
-        "encoder_bytes": sum(r["bytes"] for r in inventory if r["name"].startswith("encoders.")),
-        "bytes_per_gaussian": geo_labels / max(n, 1),
+        "byte_classes": classes,
+        "geometry_and_labels_bytes": per_gaussian,
+        "view_bytes": by_class["views"],
+        "encoder_bytes": by_class["encoders"],
+        "bytes_per_gaussian": per_gaussian / max(n, 1),
         "tensors": inventory,
     }
 

@@ -31,7 +31,7 @@ from gsffs.localize.refine import (
     scene_bounds,
 )
 from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
-from gsffs.model.scene_file import PrivateScene, SceneModel, load_model
+from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, load_model
 from gsffs.render import rasterize
 from gsffs.threads import adapt_threads, set_threads, user_set_threads
 
@@ -42,11 +42,13 @@ class Localizer:
     def __init__(
         self,
         model: SceneModel | PrivateScene,
-        scene: Scene,
+        scene: Scene | None,
         mode: str,
         cfg: LocalizeConfig,
         n_threads: int | None = None,
     ) -> None:
+        """``scene`` holds the queries (and the mapping cameras, unless a private scene file
+        holds them: then ``scene`` may be None and only label maps localize)."""
         if mode not in MODES:
             raise InputError(f"mode must be one of {MODES}, got {mode!r}")
         if cfg.optimizer not in OPTIMIZERS:
@@ -59,13 +61,25 @@ class Localizer:
             )
         if mode == "feature" and model.features is None:
             raise InputError("this model has no feature field: train the joint phase", model.path)
+        views = getattr(model, "views", None)
+        # scene indices of the mapping views, where they come from the scene
+        self.mapping: list[int] | None = None
+        if views is None:
+            if scene is None:
+                raise InputError(
+                    "this private scene file holds no mapping views: give the scene's data "
+                    "folder, or export it again with gsffs export-private (it stores them)",
+                    getattr(model, "path", None),
+                )
+            views = MapViews.from_scene(scene)
+            self.mapping = scene.split("mapping") or list(range(len(scene)))
         if isinstance(model, SceneModel) and mode == "privacy":
-            model = model.private()
+            model = model.private(views)
         self.model, self.scene, self.mode, self.cfg = model, scene, mode, cfg
+        self.views = views
         self.n_threads = n_threads
-        self.mapping = scene.split("mapping") or list(range(len(scene)))
-        self.distance = scene.scale_facts()["median_camera_distance"]
-        self.bounds = scene_bounds(scene.centers[self.mapping])
+        self.distance = views.distance
+        self.bounds = scene_bounds(camera_center(views.w2c))
         self.encoders = model.encoders
         # What does not depend on the query: the splats and each level's channels (features
         # in feature mode, one-hot labels in privacy mode; photometric colours depend on the
@@ -75,6 +89,11 @@ class Localizer:
             {} if mode == "photometric" else {lv: model.level_channels(lv) for lv in model.levels}
         )
         self._db: np.ndarray | None = None
+
+    def _scene(self) -> Scene:
+        if self.scene is None:
+            raise InputError("this localizer has no scene: it localizes label maps only")
+        return self.scene
 
     # ---- retrieval ------------------------------------------------------------------------
     def _retrieval_kind(self) -> str:
@@ -112,14 +131,14 @@ class Localizer:
     def _label_descriptor(self, q: QueryLabels) -> np.ndarray:
         return label_descriptor(q.labels[self._retrieval_level()], q.num_classes)
 
-    def rendered_labels(self, i: int) -> np.ndarray:
-        """The label map the scene renders at image i's pose, at the retrieval level's
+    def rendered_labels(self, j: int) -> np.ndarray:
+        """The label map the scene renders at mapping view j's pose, at the retrieval level's
         resolution: argmax of the blended one-hot labels, -1 where alpha < min_alpha."""
         level = self._retrieval_level()
-        cam = self.scene.cameras[i]
+        cam = self.views.cameras[j]
         if level == "coarse":
             cam = cam.at_stride(self.encoders.coarse_stride)
-        w2c = torch.as_tensor(self.scene.w2c[i], dtype=torch.float32)
+        w2c = torch.as_tensor(self.views.w2c[j], dtype=torch.float32)
         with torch.no_grad():
             out = rasterize(*self.splats, self.channels[level], w2c, cam, n_threads=self.n_threads)
         labels = out.render.argmax(-1)
@@ -130,14 +149,17 @@ class Localizer:
         if self._db is None:
             if self._retrieval_kind() == "labels":
                 k = self.channels[self._retrieval_level()].shape[1]
-                rows = [label_descriptor(self.rendered_labels(i), k) for i in self.mapping]
+                rows = [
+                    label_descriptor(self.rendered_labels(j), k) for j in range(len(self.views))
+                ]
             else:
-                rows = [self._descriptor(self.scene.load_image(i)) for i in self.mapping]
+                scene = self._scene()
+                rows = [self._descriptor(scene.load_image(i)) for i in self.mapping]
             self._db = np.stack(rows)
         return self._db
 
     def retrieve(self, image: np.ndarray, k: int) -> list[int]:
-        """Indices (into the scene) of the k most similar mapping images."""
+        """The k mapping views (indices into ``self.views``) most similar to ``image``."""
         return self._nearest(self._descriptor(image), k)
 
     def retrieve_labels(self, q: QueryLabels, k: int) -> list[int]:
@@ -145,12 +167,11 @@ class Localizer:
         return self._nearest(self._label_descriptor(q), k)
 
     def _nearest(self, desc: np.ndarray, k: int) -> list[int]:
-        idx = top_k(desc[None], self._database(), k)[0]
-        return [self.mapping[j] for j in idx]
+        return [int(j) for j in top_k(desc[None], self._database(), k)[0]]
 
     # ---- refinement -----------------------------------------------------------------------
     def levels(self, i: int, image: np.ndarray, init_w2c: np.ndarray) -> list[Level]:
-        cfg, cam = self.cfg, self.scene.cameras[i]
+        cfg, cam = self.cfg, self._scene().cameras[i]
         img_t = torch.from_numpy(image)
         if self.mode == "photometric":
             center = torch.as_tensor(camera_center(init_w2c), dtype=torch.float32)
@@ -227,7 +248,7 @@ class Localizer:
 
     def localize(self, i: int, starts: list[np.ndarray], on_step=None) -> tuple[RefineResult, dict]:
         """Refine each start for query image i; the best result and its timing record."""
-        image = self.scene.load_image(i)
+        image = self._scene().load_image(i)
         t0 = time.perf_counter()
         # Only the photometric objective depends on the start (its SH colours); the others
         # encode the query once for every start.
@@ -243,16 +264,20 @@ class Localizer:
     def localize_labels(
         self,
         q: QueryLabels,
-        camera: PinholeCamera,
+        camera: PinholeCamera | None = None,
         starts: list[np.ndarray] | None = None,
         name: str = "query",
         on_step=None,
     ) -> tuple[RefineResult, dict]:
-        """Privacy localization from what a client sends: its label maps and intrinsics.
-        ``starts``: initial poses (default: the retrieved mapping poses, ``cfg.top_k``)."""
+        """Privacy localization from what a client sends: its label maps and intrinsics
+        (``camera``, default: the one the label maps carry). ``starts``: initial poses
+        (default: the retrieved mapping poses, ``cfg.top_k``)."""
         t0 = time.perf_counter()
+        camera = camera or q.camera
+        if camera is None:
+            raise InputError(f"query {name!r}: no intrinsics given and none in its label maps")
         if starts is None:
-            starts = [self.scene.w2c[j] for j in self.retrieve_labels(q, self.cfg.top_k)]
+            starts = [self.views.w2c[j] for j in self.retrieve_labels(q, self.cfg.top_k)]
         results = _refine_starts(self, self.label_levels(q, camera), starts, on_step)
         return self._record(name, results, t0)
 
@@ -307,11 +332,58 @@ def initial_poses(
                 raise InputError(f"the pairs file has no database image for query {name!r}")
             starts[i] = [scene.w2c[scene.index(n)] for n in pairs[name][:k]]
         else:
-            starts[i] = [scene.w2c[j] for j in localizer.retrieve(scene.load_image(i), k)]
+            starts[i] = [localizer.views.w2c[j] for j in localizer.retrieve(scene.load_image(i), k)]
     return starts
 
 
 # ---- many queries, optionally in worker processes -------------------------------------------
+
+
+def _print_progress(k: int, n: int, info: dict, t0: float) -> None:
+    import sys
+
+    # Per level: each level has its own objective, so a coarse loss and a fine one are not
+    # comparable.
+    losses = ", ".join(
+        f"{lv['level']} {lv['first_loss']:.4g} -> {lv['best_loss']:.4g}" for lv in info["levels"]
+    )
+    print(
+        f"[localize] {k}/{n} {info['name']}: {info['status']}, {info['seconds']:.1f} s, loss "
+        f"{losses} (elapsed {time.perf_counter() - t0:.0f} s)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def localize_label_queries(
+    localizer: Localizer,
+    queries: list[QueryLabels],
+    starts: dict[str, list[np.ndarray]] | None = None,
+    progress: bool = True,
+    on_result: Callable[[str, np.ndarray, dict], None] | None = None,
+) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """Privacy localization of label maps (each with its ``name`` and ``camera``), as a
+    privacy server runs it; ``starts``: initial poses per name (default: label retrieval).
+    Returns ({name: w2c}, records in query order); ``on_result(name, w2c, record)`` as each
+    query finishes."""
+    poses: dict[str, np.ndarray] = {}
+    records = []
+    t0 = time.perf_counter()
+    adapt = localizer.n_threads is None and not user_set_threads()
+    for k, q in enumerate(queries, 1):
+        if adapt:
+            adapt_threads()
+        best, info = localizer.localize_labels(
+            q, starts=None if starts is None else starts[q.name], name=q.name
+        )
+        poses[q.name] = best.w2c
+        records.append(info)
+        if on_result is not None:
+            on_result(q.name, best.w2c, info)
+        if progress:
+            _print_progress(k, len(queries), info, t0)
+    return poses, records
+
 
 _WORKER: dict = {}
 
@@ -361,19 +433,7 @@ def localize_queries(
 
     def report(k: int, info: dict) -> None:
         if progress:
-            # Per level: each level has its own objective, so a coarse loss and a fine one
-            # are not comparable.
-            losses = ", ".join(
-                f"{lv['level']} {lv['first_loss']:.4g} -> {lv['best_loss']:.4g}"
-                for lv in info["levels"]
-            )
-            print(
-                f"[localize] {k}/{len(queries)} {info['name']}: {info['status']}, "
-                f"{info['seconds']:.1f} s, loss {losses} "
-                f"(elapsed {time.perf_counter() - t0:.0f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
+            _print_progress(k, len(queries), info, t0)
 
     if workers <= 1:
         adapt = localizer.n_threads is None and not user_set_threads()

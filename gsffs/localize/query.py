@@ -9,7 +9,8 @@ coarse map with those of label maps rendered from the private scene at the mappi
 so no image of the map is read either.
 
 Files: ``save_query_labels`` / ``load_query_labels`` write one safetensors file per query
-(an integer map per level, the image size and the class count in the metadata).
+(an integer map per level; the image size, the class count and, where known, the query's
+name and pinhole intrinsics in the metadata: everything a privacy server needs of a query).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from gsffs.errors import InputError
+from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.encoders import FeatureEncoders
 
 LABELS_KIND = "gsffs.query_labels"
@@ -34,10 +36,23 @@ class QueryLabels:
     width: int  # the image the maps were computed from
     height: int
     num_classes: int
+    camera: PinholeCamera | None = None  # its intrinsics, at width x height
+    name: str | None = None  # the query image's name, for pose files
 
 
-def query_labels(encoders: FeatureEncoders, image: np.ndarray) -> QueryLabels:
-    """The label maps of ``image`` ([H, W, 3] float in [0, 1]) under the scene's nets."""
+def query_labels(
+    encoders: FeatureEncoders,
+    image: np.ndarray,
+    camera: PinholeCamera | None = None,
+    name: str | None = None,
+) -> QueryLabels:
+    """The label maps of ``image`` ([H, W, 3] float in [0, 1]) under the scene's nets, with
+    the image's intrinsics and name where given (they travel with the maps)."""
+    if camera is not None and (camera.width, camera.height) != image.shape[1::-1]:
+        raise InputError(
+            f"the image is {image.shape[1]}x{image.shape[0]}, its camera "
+            f"{camera.width}x{camera.height}"
+        )
     h, w = image.shape[:2]
     with torch.no_grad():
         out = encoders(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None])
@@ -47,7 +62,7 @@ def query_labels(encoders: FeatureEncoders, image: np.ndarray) -> QueryLabels:
         if key.endswith("_logits")
     }
     k = int(next(v for key, v in out.items() if key.endswith("_logits")).shape[1])
-    return QueryLabels(levels, w, h, k)
+    return QueryLabels(levels, w, h, k, camera, name)
 
 
 def save_query_labels(path: str | Path, q: QueryLabels) -> None:
@@ -62,6 +77,10 @@ def save_query_labels(path: str | Path, q: QueryLabels) -> None:
         "num_classes": q.num_classes,
         "levels": list(q.labels),
     }
+    if q.camera is not None:
+        meta["camera"] = q.camera.to_dict()
+    if q.name is not None:
+        meta["name"] = q.name
     save_checkpoint(path, tensors, meta)
 
 
@@ -88,4 +107,29 @@ def load_query_labels(path: str | Path) -> QueryLabels:
     extra = set(tensors) - {f"labels.{lv}" for lv in levels}
     if extra:
         raise InputError(f"unexpected tensors {sorted(extra)}", path)
-    return QueryLabels(labels, w, h, k)
+    camera = None
+    if "camera" in meta:
+        camera = camera_from_dict(meta["camera"], path)
+        if (camera.width, camera.height) != (w, h):
+            raise InputError(
+                f"the camera is {camera.width}x{camera.height}, the label maps' image {w}x{h}",
+                path,
+            )
+    name = meta.get("name")
+    if name is not None and (not isinstance(name, str) or not name):
+        raise InputError("metadata 'name' must be a non-empty string", path)
+    return QueryLabels(labels, w, h, k, camera, name)
+
+
+def camera_from_dict(d: object, path: str | Path | None = None) -> PinholeCamera:
+    """Pinhole intrinsics from ``PinholeCamera.to_dict``'s JSON, checked (positive, finite)."""
+    keys = ("fx", "fy", "cx", "cy", "width", "height")
+    if not isinstance(d, dict) or set(d) != set(keys):
+        raise InputError(f"a camera must be an object with exactly {list(keys)}", path)
+    vals = [d[k] for k in keys]
+    ok = all(isinstance(v, int | float) and not isinstance(v, bool) for v in vals)
+    if not ok or not all(np.isfinite(v) and v > 0 for v in vals):
+        raise InputError(f"camera values must be finite numbers > 0, got {d}", path)
+    if any(float(d[k]) != int(d[k]) for k in ("width", "height")):
+        raise InputError("camera width and height must be whole numbers", path)
+    return PinholeCamera(*(float(d[k]) for k in keys[:4]), int(d["width"]), int(d["height"]))

@@ -12,8 +12,11 @@ metadata's ``kind``:
   rotations, opacities, with the 3D filter folded into scales and opacities so no
   camera-derived quantity is stored), ONE integer label per Gaussian per level (the hard
   argmax of its soft assignment to the prototypes), the weights of the 2D encoders and
-  segmentation heads that the query side runs, and the working downscale.
-  :class:`PrivateScene` renders label maps and refuses RGB or feature rendering.
+  segmentation heads that the query side runs, the working downscale and, optionally, the
+  mapping views (:class:`MapViews`: the poses and intrinsics of the mapping cameras and the
+  scene's median camera distance, so that retrieval and refinement need no data folder; no
+  image, no image name). :class:`PrivateScene` renders label maps and refuses RGB or feature
+  rendering.
 
 Both kinds answer the same questions, so that localization, rendering and the audit need not
 ask which one they hold: ``splats()`` (the Gaussians ready for ``rasterize``, 3D filter
@@ -31,8 +34,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
+import numpy as np
 import torch
 
 from gsffs.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
@@ -58,15 +62,28 @@ from gsffs.model.validate import (
     non_negative,
     one_of,
     positive,
+    rigid_transforms,
     within,
 )
 from gsffs.render import RenderOutput, apply_3d_filter, rasterize
 
+if TYPE_CHECKING:
+    from gsffs.data import Scene
+
 SCENE_KIND = "gsffs.scene"
 PRIVATE_KIND = "gsffs.private_scene"
 # The only metadata a private scene file carries (gsffs.audit.storage checks it).
-PRIVATE_META_KEYS = ("kind", "levels", "num_classes", "encoders", "num_gaussians", "downscale")
+PRIVATE_META_KEYS = (
+    "kind",
+    "levels",
+    "num_classes",
+    "encoders",
+    "num_gaussians",
+    "downscale",
+    "median_camera_distance",
+)
 GEOMETRY_KEYS = ("geometry.means", "geometry.scales", "geometry.quats", "geometry.opacities")
+VIEW_KEYS = ("views.w2c", "views.intrinsics")  # the mapping cameras (MapViews)
 LEVELS = ("coarse", "fine")  # the encoders have one head each
 
 
@@ -88,11 +105,48 @@ class Splats(NamedTuple):
 
 def allowed_private_tensor(name: str, levels: list[str]) -> bool:
     """The only tensors a private scene file may hold."""
-    return (
-        name in GEOMETRY_KEYS
-        or name in {f"labels.{lv}" for lv in levels}
-        or name.startswith("encoders.")
-    )
+    return byte_class(name, levels) is not None
+
+
+@dataclass(frozen=True)
+class MapViews:
+    """The mapping cameras of a scene: where localization starts from and what bounds it.
+
+    A private scene stores them so that a server localizes from the file alone: retrieval
+    compares a query's label maps with label maps rendered at these poses, the refinement
+    starts at the retrieved ones and scales its steps by ``distance``. They are geometry (the
+    path the mapping camera took), not appearance, and carry no image name.
+    """
+
+    w2c: np.ndarray  # [M, 4, 4] float64, world to camera
+    cameras: list[PinholeCamera]  # at the working resolution
+    distance: float  # the scene's median camera distance (Scene.scale_facts)
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> MapViews:
+        """The mapping split of ``scene`` (all its images when it has no split)."""
+        idx = scene.split("mapping") or list(range(len(scene)))
+        return cls(
+            np.asarray(scene.w2c[idx], dtype=np.float64),
+            [scene.cameras[i] for i in idx],
+            float(scene.scale_facts()["median_camera_distance"]),
+        )
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        k = [[c.fx, c.fy, c.cx, c.cy, c.width, c.height] for c in self.cameras]
+        return {
+            "views.w2c": torch.from_numpy(np.ascontiguousarray(self.w2c, dtype=np.float64)),
+            "views.intrinsics": torch.tensor(k, dtype=torch.float64).reshape(-1, 6),
+        }
+
+    @classmethod
+    def from_tensors(cls, tensors: dict, distance: float) -> MapViews:
+        k = tensors["views.intrinsics"].double().numpy()
+        cameras = [PinholeCamera(*map(float, r[:4]), int(r[4]), int(r[5])) for r in k]
+        return cls(tensors["views.w2c"].double().numpy(), cameras, float(distance))
 
 
 @dataclass
@@ -160,9 +214,9 @@ class SceneModel:
         """RGB [N, 3] of every Gaussian seen from ``camera_center`` (its SH colours)."""
         return self.gaussians.colors(camera_center).detach()
 
-    def private(self) -> PrivateScene:
+    def private(self, views: MapViews | None = None) -> PrivateScene:
         """The private scene of this model, in memory (what ``export_private`` writes)."""
-        tensors, meta = private_tensors(self)
+        tensors, meta = private_tensors(self, views)
         return PrivateScene.from_tensors(tensors, meta, self.path)
 
 
@@ -179,6 +233,7 @@ class PrivateScene:
     encoders: FeatureEncoders
     path: Path
     downscale: float = 1.0
+    views: MapViews | None = None  # the mapping cameras, where the file holds them
 
     @classmethod
     def load(cls, path: str | Path) -> PrivateScene:
@@ -208,6 +263,9 @@ class PrivateScene:
             path,
             # files written before the downscale was recorded were localized at native size
             float(meta.get("downscale", 1.0)),
+            MapViews.from_tensors(tensors, meta["median_camera_distance"])
+            if "views.w2c" in tensors
+            else None,
         )
 
     @property
@@ -269,8 +327,11 @@ def load_model(path: str | Path) -> SceneModel | PrivateScene:
 
 
 @torch.no_grad()
-def private_tensors(model: SceneModel) -> tuple[dict[str, torch.Tensor], dict]:
-    """The tensors and metadata of the private scene of a trained feature model."""
+def private_tensors(
+    model: SceneModel, views: MapViews | None = None
+) -> tuple[dict[str, torch.Tensor], dict]:
+    """The tensors and metadata of the private scene of a trained feature model, with the
+    mapping ``views`` where given."""
     if model.features is None:
         raise InputError(
             "this model has no feature field (train the joint phase: gsffs train --stage all)",
@@ -296,24 +357,60 @@ def private_tensors(model: SceneModel) -> tuple[dict[str, torch.Tensor], dict]:
         "num_gaussians": len(model.gaussians),
         "downscale": model.downscale,
     }  # no source path: a shared scene file should not tell where or by whom it was built
+    if views is not None:
+        tensors.update(views.tensors())
+        meta["median_camera_distance"] = views.distance
     return tensors, meta
 
 
-def export_private(model: SceneModel, path: str | Path) -> dict:
-    """Write the private scene of a trained feature model; returns a storage report."""
-    tensors, meta = private_tensors(model)
+# What each tensor of a private scene file is, for the storage report and audit.
+BYTE_CLASSES = {
+    "geometry": "centers, scales, rotations, opacities of the Gaussians",
+    "labels": "one integer label per Gaussian per level",
+    "views": "poses and intrinsics of the mapping cameras",
+    "encoders": "weights of the query-side 2D encoders and segmentation heads",
+}
+
+
+def byte_class(name: str, levels: list[str]) -> str | None:
+    """The class (a key of ``BYTE_CLASSES``) of a private scene's tensor; None: not allowed."""
+    if name in GEOMETRY_KEYS:
+        return "geometry"
+    if name in {f"labels.{lv}" for lv in levels}:
+        return "labels"
+    if name in VIEW_KEYS:
+        return "views"
+    if name.startswith("encoders."):
+        return "encoders"
+    return None
+
+
+def bytes_by_class(tensors: dict[str, torch.Tensor], levels: list[str]) -> dict[str, int]:
+    """Bytes of tensor data per class ("other" for tensors no class admits)."""
+    out = dict.fromkeys(BYTE_CLASSES, 0)
+    for name, t in tensors.items():
+        cls = byte_class(name, levels) or "other"
+        out[cls] = out.get(cls, 0) + t.numel() * t.element_size()
+    return out
+
+
+def export_private(model: SceneModel, path: str | Path, views: MapViews | None = None) -> dict:
+    """Write the private scene of a trained feature model (with the mapping ``views`` where
+    given: a server then localizes from the file alone); returns a storage report."""
+    tensors, meta = private_tensors(model, views)
     save_checkpoint(path, tensors, meta)
     n = meta["num_gaussians"]
-    geometry_bytes = sum(
-        t.numel() * t.element_size() for k, t in tensors.items() if not k.startswith("encoders.")
-    )
+    classes = bytes_by_class(tensors, meta["levels"])
+    per_gaussian = classes["geometry"] + classes["labels"]
     return {
         "full_scene_bytes": Path(model.path).stat().st_size,
         "private_scene_bytes": Path(path).stat().st_size,
-        "private_geometry_and_labels_bytes": geometry_bytes,
-        "encoder_bytes": Path(path).stat().st_size - geometry_bytes,
+        "bytes_by_class": classes,
+        "private_geometry_and_labels_bytes": per_gaussian,
+        "view_bytes": classes["views"],
+        "encoder_bytes": classes["encoders"],
         "num_gaussians": n,
-        "bytes_per_gaussian_private": geometry_bytes / max(n, 1),
+        "bytes_per_gaussian_private": per_gaussian / max(n, 1),
         "bytes_per_gaussian_full": Path(model.path).stat().st_size / max(n, 1),
     }
 
@@ -337,6 +434,7 @@ PRIVATE_META = (
     MetaSpec("num_gaussians", "int", rule=at_least(0)),
     MetaSpec("encoders", "object"),
     MetaSpec("downscale", "number", required=False, rule=above(0)),
+    MetaSpec("median_camera_distance", "number", required=False, rule=above(0)),
 )
 SCENE_META = (
     MetaSpec("kind", "str"),
@@ -390,6 +488,21 @@ def _private_geometry() -> list[TensorSpec]:
     ]
 
 
+def _map_views() -> list[TensorSpec]:
+    """The optional mapping cameras (``MapViews``): poses and pinhole intrinsics."""
+    return [
+        TensorSpec("views.w2c", FLOAT, ("M", 4, 4), (finite, rigid_transforms), False),
+        TensorSpec(
+            "views.intrinsics",
+            FLOAT,
+            ("M", 6),
+            (finite, positive("fx, fy, cx, cy, width, height")),
+            False,
+            note="fx, fy, cx, cy, width, height",
+        ),
+    ]
+
+
 def _scene_gaussians() -> list[TensorSpec]:
     """Unconstrained parameters (log-scales, opacity logits): any finite value is valid; raw
     quaternions are normalised when used, so only an all-zero one is not."""
@@ -423,8 +536,15 @@ def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | P
     encoder_specs = v.module("encoders.", lambda: _encoder_module(encoders), "encoders")
     v.done()
     v.symbols["N"] = (meta["num_gaussians"], "metadata num_gaussians")
-    specs = _private_geometry()
+    specs = _private_geometry() + _map_views()
     specs += [TensorSpec(f"labels.{lv}", INT, ("N",), (class_labels(k),)) for lv in levels]
+    held = [key in tensors for key in VIEW_KEYS] + ["median_camera_distance" in meta]
+    if any(held) and not all(held):
+        v.add(
+            "the mapping views need all of tensors 'views.w2c', 'views.intrinsics' and metadata "
+            "'median_camera_distance'"
+        )
+        v.done()
 
     def unexpected(names: list[str]) -> str:
         forbidden = [n for n in names if not allowed_private_tensor(n, levels)]

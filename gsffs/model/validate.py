@@ -188,6 +188,26 @@ def no_zero_rows(what: str) -> Check:
     return check
 
 
+def rigid_transforms(t: torch.Tensor) -> str | None:
+    """[..., 4, 4] world-to-camera matrices: a rotation (orthonormal to 1e-4, det +1), a
+    translation and the row (0, 0, 0, 1)."""
+    if not t.numel():
+        return None
+    m = t.double().reshape(-1, 4, 4)
+    r = m[:, :3, :3]
+    eye = torch.eye(3, dtype=m.dtype)
+    bad_r = ((r @ r.transpose(1, 2) - eye).abs().amax(dim=(1, 2)) > 1e-4) | (
+        torch.linalg.det(r) < 0
+    )
+    bad_row = (m[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=m.dtype)).abs().amax(1) > 0
+    bad = (bad_r | bad_row).nonzero()
+    if not len(bad):
+        return None
+    i = int(bad[0, 0])
+    what = "a last row other than (0, 0, 0, 1)" if bad_row[i] else "a matrix that is no rotation"
+    return f"holds {what} (pose {i})"
+
+
 def class_labels(num_classes: int) -> Check:
     def check(t: torch.Tensor) -> str | None:
         if not t.numel():
