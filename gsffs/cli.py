@@ -872,15 +872,23 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         default=[],
         metavar="RUN",
-        help="trained runs with features the inverters learn from (omit both scene options "
-        "to generate and train the embedded room family)",
+        help="trained runs whose images the attacker owns (omit the scene options to generate "
+        "the embedded room family: a corpus of varied rooms and trained held-out rooms)",
+    )
+    p.add_argument(
+        "--corpus",
+        nargs="+",
+        default=[],
+        metavar="DATA",
+        help="scene folders whose images the attacker owns (no training needed)",
     )
     p.add_argument(
         "--eval-scene",
+        nargs="+",
         default=None,
         metavar="RUN",
-        help="the held-out run the attack is scored on (alone, or also among --train-scenes: "
-        "its views are split into two disjoint parts by camera position)",
+        help="the held-out runs the attack is scored on (one alone, or one also among "
+        "--train-scenes: its views are split into two disjoint parts by camera position)",
     )
     p.add_argument(
         "--data",
@@ -913,19 +921,29 @@ def privacy_audit(args: argparse.Namespace) -> int:
     from gsffs.outputs import check_output_folder
 
     cfg = apply_overrides(AUDIT_PROFILES[args.profile], parse_set_args(args.overrides))
-    train, evaluate = list(args.train_scenes), args.eval_scene
-    if evaluate is None and train:
-        raise InputError("--train-scenes needs --eval-scene (the held-out run)")
+    train, evaluate, corpus = list(args.train_scenes), args.eval_scene, list(args.corpus)
+    if evaluate is None and (train or corpus):
+        raise InputError("--train-scenes and --corpus need --eval-scene (the held-out runs)")
     if evaluate is None and args.data:
         raise InputError("--data names the scene of --eval-scene; give --eval-scene too")
-    check_output_folder(args.out, inputs=[*train, evaluate, args.data])
+    for folder in corpus:
+        if not Path(folder).exists():
+            raise InputError("corpus scene not found", folder)
+    check_output_folder(args.out, inputs=[*train, *(evaluate or []), *corpus, args.data])
     if evaluate is None:
-        train, evaluate = build_family(
+        corpus, evaluate = build_family(
             Path(args.out) / "scenes", cfg.family, cfg.n_threads, progress=not args.quiet
         )
-    report = run_audit(train, evaluate, args.out, cfg, progress=not args.quiet, eval_data=args.data)
-    for kind, r in report["results"].items():
-        print(f"{kind:<13} PSNR {r['psnr']:6.2f} dB  SSIM {r['ssim']:.3f}  LPIPS null")
+    report = run_audit(
+        train, evaluate, args.out, cfg, not args.quiet, eval_data=args.data, corpus=corpus
+    )
+    for kind, r in report["summary"].items():
+        print(
+            f"{kind:<13} PSNR {r['psnr']:6.2f} dB ({r['above_constant_db']:+.2f} over the "
+            f"constant image)  SSIM {r['ssim']:.3f}  LPIPS null"
+        )
+    gate = report["gate"]["passed"]
+    print(f"attack gate: {'-' if gate is None else 'passed' if gate else 'FAILED (too weak)'}")
     print(f"storage check: {'ok' if report['storage_ok'] else 'FAILED'} -> {args.out}/audit.md")
     return 0 if report["storage_ok"] else 1
 

@@ -4,6 +4,7 @@ private scene files, and the whole protocol (and its command) on tiny trained sc
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -156,24 +157,62 @@ def test_protocol_on_one_scene_writes_report_examples_and_weights(runs, tmp_path
     out = tmp_path / "audit"
     report = run_audit([], runs[0], out, _tiny_cfg(), progress=False)
     on_disk = json.loads((out / "audit.json").read_text())
-    assert set(on_disk) >= {"protocol", "config", "results", "storage", "comparison", "examples"}
-    assert set(on_disk["results"]) == set(INPUT_KINDS)
-    for kind, r in on_disk["results"].items():
+    top = {"gate", "label_vs_feature_db", "comparison", "protocol", "summary", "results"}
+    assert set(on_disk) >= top | {"config", "storage", "examples"}
+    assert set(on_disk["results"]) == {"run0"} and set(on_disk["summary"]) == set(INPUT_KINDS)
+    base = on_disk["baseline_mean_colour"]["run0"]["psnr"]
+    for kind, r in on_disk["results"]["run0"].items():
         assert np.isfinite(r["psnr"]) and 0 < r["psnr"] < 60, kind
+        assert r["above_constant_db"] == pytest.approx(r["psnr"] - base)
         assert -1 <= r["ssim"] <= 1 and r["lpips"] is None
-        assert len(r["per_image"]) == on_disk["protocol"]["eval_scene"]["num_views"]
-        load_inverter(out / "inverters" / f"{kind}.safetensors")
-    split = on_disk["protocol"]["split"]
-    assert split and not set(split["train_views"]) & set(split["eval_views"])
+        assert len(r["per_image"]) == on_disk["protocol"]["eval_scenes"][0]["num_views"]
+        load_inverter(r["weights"])
+    # RGB learns from the images themselves, once; the other kinds per target (its nets)
+    assert Path(on_disk["results"]["run0"]["rgb"]["weights"]).name == "rgb.safetensors"
+    assert Path(on_disk["results"]["run0"]["labels"]["weights"]).name == "run0_labels.safetensors"
+    gate = on_disk["gate"]
+    assert gate["thresholds_db"] == {"rgb": 6.0, "features": 3.0}
+    assert gate["passed"] == (
+        gate["rgb_above_constant_db"] >= 6 and gate["feature_above_constant_db"] >= 3
+    )
+    assert on_disk["label_vs_feature_db"] == pytest.approx(
+        on_disk["summary"]["features"]["psnr"] - on_disk["summary"]["labels"]["psnr"]
+    )
+    split = on_disk["protocol"]["splits"]["run0"]
+    assert not set(split["train_views"]) & set(split["eval_views"])
+    assert on_disk["protocol"]["corpus_images"] == split["num_train_views"]
     assert on_disk["storage_ok"] and report["comparison"]["target_gap_db"] == 4.0
-    k = on_disk["results"]["labels"]["channels"] // 2
-    assert k == 6 and on_disk["results"]["features"]["channels"] == 32  # 2 levels x (K, D)
+    r0 = on_disk["results"]["run0"]
+    assert r0["labels"]["channels"] // 2 == 6 and r0["features"]["channels"] == 32
     md = (out / "audit.md").read_text()
-    assert "PSNR" in md and "LPIPS" in md and "## Storage" in md
+    assert "PSNR" in md and "LPIPS" in md and "## Storage" in md and "Gate" in md
     assert len(on_disk["examples"]) == 2
     for png in on_disk["examples"]:
         with Image.open(png) as im:
             assert im.size == (3 * 64, 48)  # original | from features | from labels
+
+
+def test_attacker_maps_are_in_the_target_scene_spaces(runs):
+    """What the inverters learn from (the target's nets on an attacker's image) has the
+    channels of what they invert (the target's renders), and the client's segmentation is
+    the same map whichever way it is made."""
+    from gsffs.audit.inputs import image_maps, view_maps
+
+    model = SceneModel.load(runs[0])
+    private = model.private()
+    scene = load_scene(model.meta["data"], downscale=model.downscale)
+    other = load_scene(SceneModel.load(runs[1]).meta["data"], downscale=model.downscale)
+    image = torch.from_numpy(other.load_image(0))
+    _, rendered = view_maps(model, private, scene, 0, list(INPUT_KINDS))
+    owned = image_maps(private, image, list(INPUT_KINDS))
+    for kind in INPUT_KINDS:
+        assert owned[kind].shape == rendered[kind].shape, kind
+    assert torch.equal(owned["rgb"], image.permute(2, 0, 1))
+    norms = owned["features"].reshape(2, -1, *image.shape[:2]).norm(dim=1)
+    assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4)  # unit per pixel and level
+    same = image_maps(private, torch.from_numpy(scene.load_image(0)), ["segmentation"])
+    _, again = view_maps(model, private, scene, 0, ["segmentation"])
+    assert torch.equal(same["segmentation"], again["segmentation"])
 
 
 def test_command_held_out_scene_and_train_equals_eval(runs, tmp_path, capsys):
@@ -182,31 +221,48 @@ def test_command_held_out_scene_and_train_equals_eval(runs, tmp_path, capsys):
     args = ["privacy-audit", "--train-scenes", str(runs[1]), "--eval-scene", str(runs[0])]
     assert main([*args, "--out", str(out), *common, "--set", "kinds=features,labels"]) == 0
     report = json.loads((out / "audit.json").read_text())
-    assert report["protocol"]["mode"] == "held-out scene" and report["protocol"]["split"] is None
-    assert [s["name"] for s in report["protocol"]["train_scenes"]] == ["run1"]
-    assert set(report["results"]) == {"features", "labels"}
-    assert set(report["storage"]) == {"run0", "run1"}
-    # The eval run among the training runs: its views are split, the other run trains too.
+    assert report["protocol"]["mode"] == "held-out scenes" and report["protocol"]["splits"] == {}
+    assert [s["name"] for s in report["protocol"]["corpus"]] == ["run1"]
+    assert set(report["results"]["run0"]) == {"features", "labels"}
+    assert report["gate"]["passed"] is None  # no RGB inverter: the gate cannot be judged
+    assert set(report["storage"]) == {"run0"}
+    # The eval run among the training runs: its views are split, the other run's images join.
     out2 = tmp_path / "mixed"
     args = ["privacy-audit", "--train-scenes", str(runs[1]), str(runs[0])]
     assert main([*args, "--eval-scene", str(runs[0]), "--out", str(out2), *common]) == 0
     mixed = json.loads((out2 / "audit.json").read_text())
-    assert mixed["protocol"]["split"] is not None
-    assert [s["name"] for s in mixed["protocol"]["train_scenes"]] == ["run1", "run0"]
-    assert "PSNR" in capsys.readouterr().out
+    assert set(mixed["protocol"]["splits"]) == {"run0"}
+    assert [s["name"] for s in mixed["protocol"]["corpus"]] == ["run1", "run0"]
+    out_text = capsys.readouterr().out
+    assert "PSNR" in out_text and "attack gate:" in out_text
     # --train-scenes alone has no held-out scene.
     assert main(["privacy-audit", "--train-scenes", str(runs[1]), "--out", str(out2)]) == 2
+    # Several held-out scenes, a corpus scene folder: each scene scored with its own nets.
+    out3 = tmp_path / "two"
+    corpus = SceneModel.load(runs[1]).meta["data"]
+    args = ["privacy-audit", "--corpus", corpus, "--eval-scene", str(runs[0]), str(runs[1])]
+    assert main([*args, "--out", str(out3), *common, "--set", "kinds=rgb,features"]) == 0
+    two = json.loads((out3 / "audit.json").read_text())
+    assert set(two["results"]) == {"run0", "run1"} and two["gate"]["passed"] is not None
+    assert two["summary"]["features"]["psnr"] == pytest.approx(
+        np.mean([two["results"][t]["features"]["psnr"] for t in ("run0", "run1")])
+    )
 
 
-def test_command_without_scenes_trains_and_audits_the_room_family(tmp_path):
+def test_command_without_scenes_builds_and_audits_the_room_family(tmp_path):
     out = tmp_path / "family"
     common = ["--profile", "tiny", "--set", "n_threads=1", "--quiet", "--out", str(out)]
     kinds = ["--set", "iterations=3", "--set", "kinds=labels", "--set", "num_examples=1"]
     assert main(["privacy-audit", *common, *kinds]) == 0
     report = json.loads((out / "audit.json").read_text())
-    assert report["protocol"]["mode"] == "held-out scene"
-    assert report["protocol"]["eval_scene"]["name"] == "room_seed0_run"
-    assert [s["name"] for s in report["protocol"]["train_scenes"]] == ["room_seed1_run"]
+    assert report["protocol"]["mode"] == "held-out scenes"
+    assert [e["name"] for e in report["protocol"]["eval_scenes"]] == ["room_seed0_run"]
+    assert [s["name"] for s in report["protocol"]["corpus"]] == [
+        "room_seed1_scene",
+        "room_seed2_scene",
+    ]
+    # corpus rooms are generated, not trained
+    assert not (out / "scenes" / "room_seed1" / "run").exists()
     model = out / "scenes" / "room_seed0" / "run" / "model" / "scene.safetensors"
     stamp = model.stat().st_mtime_ns
     # A second call reuses the trained rooms (the family resumes, it does not retrain).

@@ -1,9 +1,9 @@
 """The privacy audit's configuration: one typed config, its named profiles (``AUDIT_PROFILES``).
 
-``default``: sized so that the four inverters (RGB, features, labels, 2D segmentation) train
-in about 25 minutes on the 2-core CPU for scenes at the CPU working resolution (measured:
-0.29 s per iteration of a width-24, depth-3 U-Net on 8 crops of 64 px with one thread), and
-the scene family of the no-argument mode uses the demo's quick plan.
+``default``: the full audit within an hour on the 2-core CPU: the attacker's corpus of eight
+generated rooms of varied layout, furniture, materials and light (images only), two held-out
+rooms trained with the demo's plan, and the inverters (one for RGB, three per held-out
+scene); see ``benchmarks/results/privacy_audit_rooms`` for the measured times.
 ``tiny``: a seconds-long smoke test (the test suite's).
 """
 
@@ -16,17 +16,23 @@ from gsffs.configs import Profiles
 # What the attack inverts: RGB renders (the reference), feature renders, label renders, and
 # the client's 2D segmentation (what a privacy-mode query sends).
 INPUT_KINDS = ("rgb", "features", "labels", "segmentation")
+# The attack counts only if it works (dB above the constant image, held-out scenes).
+GATE_DB = {"rgb": 6.0, "features": 3.0}
 
 
 @dataclass
 class FamilyConfig:
-    """The embedded scene family of ``gsffs privacy-audit`` without scene arguments: rooms
-    generated with several seeds (same layout, different textures), each trained with a plan
-    of the demo; the inverters train on ``train_seeds`` and are scored on ``eval_seed``."""
+    """The embedded scene family of ``gsffs privacy-audit`` without scene arguments.
 
-    plan: str = "quick"  # room size: "tiny", "quick" (gsffs demo --quick) or "full" (gsffs demo)
-    train_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
-    eval_seed: int = 0
+    The attacker's corpus: the images of rooms generated with ``corpus_seeds``, each of
+    varied layout, furniture, materials and light (``RoomConfig.vary``); nothing of them is
+    trained. The held-out rooms (``eval_seeds``; seed 0 is the demo's room, others are
+    varied too) are generated and trained with the demo's plan and attacked.
+    """
+
+    plan: str = "full"  # room size: "tiny", "quick" (gsffs demo --quick) or "full" (gsffs demo)
+    corpus_seeds: list[int] = field(default_factory=lambda: list(range(1, 9)))
+    eval_seeds: list[int] = field(default_factory=lambda: [0, 9])
 
 
 @dataclass
@@ -43,6 +49,7 @@ class AuditConfig:
     seed: int = 0
     n_threads: int = 0  # torch and numba threads; 0 = leave as they are
     kinds: list[str] = field(default_factory=lambda: list(INPUT_KINDS))
+    corpus_downscale: float = 8.0  # real scenes given as corpus load at native size / this
     # Evenly subsample each scene's views (0 = all): bounds the maps held in memory (a
     # 240x135 view is about 11 MB of maps); the inverter sees iterations x batch crops anyway.
     max_views_per_scene: int = 100
@@ -53,7 +60,7 @@ class AuditConfig:
 
 
 AUDIT_PROFILES: Profiles[AuditConfig] = Profiles("privacy-audit profile")
-AUDIT_PROFILES.register("default", "four inverters in about 25 minutes on a 2-core CPU")(
+AUDIT_PROFILES.register("default", "eight corpus rooms, two held-out rooms, within an hour")(
     AuditConfig
 )
 
@@ -70,5 +77,5 @@ def _tiny() -> AuditConfig:
         log_interval=5,
         max_views_per_scene=8,
         num_examples=2,
-        family=FamilyConfig(plan="tiny", train_seeds=[1], eval_seed=0),
+        family=FamilyConfig(plan="tiny", corpus_seeds=[1, 2], eval_seeds=[0]),
     )

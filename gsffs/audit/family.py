@@ -1,10 +1,10 @@
-"""The embedded scene family: generated rooms with several seeds, trained as the demo's.
+"""The embedded scene family: generated rooms, the attacker's corpus and the held-out ones.
 
-The room's layout and camera loop are fixed; the seed changes every texture (floor, bricks,
-posters, checkers), so an inverter trained on some seeds and scored on another has to
-generalise appearance, as the paper's train-on-six-scenes, test-on-chess protocol asks.
-Training is the demo's (the room sizes of ``gsffs.data.synthetic_room.ROOMS`` with their
-training profiles ``room-<size>``), resumed where a previous call left off.
+Corpus rooms are generated only (their images are what the attacker owns); each seed draws
+its own layout, furniture, wall materials, colours and light as well as textures
+(``RoomConfig.vary``). Held-out rooms are generated and trained as the demo's (the room
+sizes of ``gsffs.data.synthetic_room.ROOMS`` with their training profiles ``room-<size>``),
+resumed where a previous call left off; seed 0 is the demo's own room.
 """
 
 from __future__ import annotations
@@ -22,6 +22,16 @@ from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
 
 
+def room_scene(out_dir: str | Path, seed: int, size: str, progress: bool = False) -> Path:
+    """Generate (if absent) the room of ``seed`` at ``size`` (a name of ``ROOMS``; varied
+    unless seed 0, the demo's room); its scene folder."""
+    scene_dir = Path(out_dir) / "scene"
+    if not (scene_dir / "transforms.json").is_file():
+        cfg = dataclasses.replace(ROOMS[size], seed=seed, vary=seed != 0)
+        generate_room(scene_dir, cfg, progress=progress)
+    return scene_dir
+
+
 def train_room(
     out_dir: str | Path,
     seed: int,
@@ -30,11 +40,9 @@ def train_room(
     progress: bool = False,
 ) -> Path:
     """Generate (if absent) and train (or finish training) the room of ``seed`` at ``size``
-    (a name of ``ROOMS``, trained with the profile ``room-<size>``); the run dir."""
+    (trained with the profile ``room-<size>``); the run dir."""
     out_dir = Path(out_dir)
-    scene_dir = out_dir / "scene"
-    if not (scene_dir / "transforms.json").is_file():
-        generate_room(scene_dir, dataclasses.replace(ROOMS[size], seed=seed), progress=progress)
+    scene_dir = room_scene(out_dir, seed, size, progress)
     cfg = apply_overrides(TRAIN_PROFILES[f"room-{size}"], {"seed": seed, "n_threads": n_threads})
     run_dir = out_dir / "run"
     model_file = run_dir / "model" / "scene.safetensors"
@@ -47,22 +55,30 @@ def train_room(
 
 def build_family(
     out_dir: str | Path, family: FamilyConfig, n_threads: int = 0, progress: bool = False
-) -> tuple[list[Path], Path]:
-    """Train every room of the family under ``out_dir``; (train runs, eval run)."""
+) -> tuple[list[Path], list[Path]]:
+    """Generate the corpus rooms and train the held-out ones under ``out_dir``;
+    (corpus scene folders, held-out run folders)."""
     if family.plan not in ROOMS:
         raise InputError(f"family.plan must be one of {list(ROOMS)}, got {family.plan!r}")
-    if family.eval_seed in family.train_seeds:
+    shared = sorted(set(family.eval_seeds) & set(family.corpus_seeds))
+    if shared:
         raise InputError(
-            f"family.eval_seed {family.eval_seed} is also a training seed: the held-out room "
-            "must be a different one"
+            f"family seeds {shared} are both corpus and held-out: the held-out rooms must be "
+            "other rooms"
         )
-    if not family.train_seeds:
-        raise InputError("family.train_seeds is empty")
+    if not family.corpus_seeds or not family.eval_seeds:
+        raise InputError("family.corpus_seeds and family.eval_seeds must not be empty")
     out_dir = Path(out_dir)
-    runs = {}
-    for seed in [*family.train_seeds, family.eval_seed]:
+    corpus = []
+    for seed in family.corpus_seeds:
         if progress:
-            print(f"[privacy-audit] room seed {seed}: generating and training ({family.plan})")
-        room_dir = out_dir / f"room_seed{seed}"
-        runs[seed] = train_room(room_dir, seed, family.plan, n_threads, progress)
-    return [runs[s] for s in family.train_seeds], runs[family.eval_seed]
+            print(f"[privacy-audit] corpus room seed {seed}: generating ({family.plan})")
+        corpus.append(room_scene(out_dir / f"room_seed{seed}", seed, family.plan))
+    runs = []
+    for seed in family.eval_seeds:
+        if progress:
+            print(f"[privacy-audit] held-out room seed {seed}: generating and training")
+        runs.append(
+            train_room(out_dir / f"room_seed{seed}", seed, family.plan, n_threads, progress)
+        )
+    return corpus, runs

@@ -1,6 +1,7 @@
-"""What the attacker inverts: maps rendered (or computed) at the real images' poses.
+"""What the attacker inverts, and what it learns from.
 
-Per view of a trained scene, at the working resolution of the real image:
+Scored: per view of a held-out (target) scene, at the working resolution of the real image
+(:func:`view_maps`):
 
 * ``rgb``: the full scene's RGB render (the upper bound: the map IS an image);
 * ``features``: the full scene's rendered feature maps, per level, unit per pixel as in
@@ -14,6 +15,15 @@ Per view of a trained scene, at the working resolution of the real image:
   per level.
 
 The target of every map is the real image (``scene.load_image(i)``).
+
+Learnt from: images the attacker owns (never the target's), turned into the target's map
+spaces by what the attacker holds of the target (:func:`image_maps`): the query-side nets
+ship in the private file and in every client, so anyone holding them can compute, for any
+image, the encoders' features (what feature renders are trained to reproduce) and the
+segmentation heads' labels (what label renders and client maps hold). Each scene's feature
+space and label numbering are its own, so maps of other scenes would teach nothing about the
+target's; its own nets on other images do. RGB renders are images, so the RGB reference
+learns from the images themselves.
 """
 
 from __future__ import annotations
@@ -67,6 +77,51 @@ def _upsample_nearest(x: torch.Tensor, stride: int, size: tuple[int, int]) -> to
     return up[:, : size[0], : size[1]]
 
 
+def _segmentation_maps(private: PrivateScene, image: torch.Tensor, blend: bool) -> torch.Tensor:
+    """One-hot argmax of the segmentation heads on ``image`` [H, W, 3], per level: the coarse
+    cells repeated over their pixels (``blend`` False: what a client sends) or upsampled
+    bilinearly (``blend`` True: as a label render's coarse level is)."""
+    size = tuple(image.shape[:2])
+    stride = private.encoders.coarse_stride
+    enc = private.encoders(image.permute(2, 0, 1)[None])
+    per_level = []
+    for lv in private.levels:
+        labels = enc[f"{lv}_logits"][0].argmax(0)
+        one_hot = F.one_hot(labels, private.num_classes).permute(2, 0, 1).float()
+        if lv == "coarse":
+            if blend:
+                one_hot = upsample_features(one_hot[None], stride, size, normalize=False)[0]
+            else:
+                one_hot = _upsample_nearest(one_hot, stride, size)
+        per_level.append(one_hot[:, : size[0], : size[1]])
+    return torch.cat(per_level, 0)
+
+
+@torch.no_grad()
+def image_maps(private: PrivateScene, image: torch.Tensor, kinds: list[str]) -> dict:
+    """The maps of an attacker-owned ``image`` [H, W, 3] in the target's spaces (its nets):
+    rgb the image, features its encoder features (unit per pixel, coarse upsampled as a
+    feature render is), labels and segmentation its heads' one-hot labels."""
+    size = tuple(image.shape[:2])
+    out: dict[str, torch.Tensor] = {}
+    if "rgb" in kinds:
+        out["rgb"] = image.permute(2, 0, 1)
+    if "features" in kinds:
+        enc = private.encoders(image.permute(2, 0, 1)[None])
+        per_level = []
+        for lv in private.levels:
+            f = F.normalize(enc[lv][0], dim=0)
+            if lv == "coarse":
+                f = upsample_features(f[None], private.encoders.coarse_stride, size)[0]
+            per_level.append(f[:, : size[0], : size[1]])
+        out["features"] = torch.cat(per_level, 0)
+    if "labels" in kinds:
+        out["labels"] = _segmentation_maps(private, image, blend=True)
+    if "segmentation" in kinds:
+        out["segmentation"] = _segmentation_maps(private, image, blend=False)
+    return {k: v.contiguous() for k, v in out.items()}
+
+
 @torch.no_grad()
 def view_maps(
     model: SceneModel,
@@ -109,15 +164,7 @@ def view_maps(
             per_level.append(s)
         out["labels"] = torch.cat(per_level, 0)
     if "segmentation" in kinds:
-        enc = private.encoders(image.permute(2, 0, 1)[None])
-        per_level = []
-        for lv in levels:
-            labels = enc[f"{lv}_logits"][0].argmax(0)
-            one_hot = F.one_hot(labels, private.num_classes).permute(2, 0, 1).float()
-            if lv == "coarse":
-                one_hot = _upsample_nearest(one_hot, stride, size)
-            per_level.append(one_hot[:, : size[0], : size[1]])
-        out["segmentation"] = torch.cat(per_level, 0)
+        out["segmentation"] = _segmentation_maps(private, image, blend=False)
     return image.permute(2, 0, 1).contiguous(), {k: v.contiguous() for k, v in out.items()}
 
 

@@ -1,19 +1,27 @@
 """The privacy attack of the paper's appendix, as an audit of exported scenes.
 
 Protocol (paper, appendix "Privacy attack"; Pittaluga et al. 2019): one inversion model per
-input kind (``gsffs.audit.inputs``) is trained on (map, real image) pairs of the training
-scenes and scored on a held-out scene by PSNR and SSIM of its reconstructions against the real
-images. Maps are made at the real images' poses: RGB and features from the full scene, labels
-from the private scene file (exported here, then read back, as an attacker would), the 2D
-segmentation from the private file's encoders on the real image.
+input kind (``gsffs.audit.inputs``) and held-out (target) scene, trained on (map, image)
+pairs and scored on the target's own maps by PSNR and SSIM of its reconstructions against
+the real images. Scored maps are made at the target's real poses: RGB and features rendered
+from the full scene, labels rendered from the private scene file (exported here, then read
+back, as an attacker would), the 2D segmentation of the private file's nets on the image.
 
-Held-out data: another scene when one is given (the paper: six 7-Scenes scenes for training,
-chess for evaluation); with a single scene (only ``eval_run``, or ``eval_run`` among the
-training runs) its views are split into two disjoint parts by camera position
-(``inputs.split_views``): one trains, the other evaluates.
+The attacker learns from images it owns, never the target's: the corpus (generated rooms of
+varied layout and light, real scenes given as ``corpus``, the images of ``train_runs``, or,
+with one scene only, the views of one part of it split by camera position,
+``inputs.split_views``). It turns them into the target's map spaces with the target's own
+query-side nets, which ship in the private file and in every client (``inputs.image_maps``);
+each scene's features and label numbering are its own, so another scene's maps would teach
+nothing about the target's. The RGB reference learns from the images themselves (an RGB
+render is an image), once for all targets.
 
-Everything lands in ``out``: ``audit.json``, ``audit.md``, ``examples/*.png`` (original /
-from features / from labels), ``inverters/<kind>.safetensors``, ``private/<scene>.safetensors``.
+The attack counts only if it works: the gate (``GATE_DB``) asks RGB and feature inversion
+to beat the constant image (the corpus's mean colour) by 6 and 3 dB on the held-out scenes.
+
+Everything lands in ``out``: ``audit.json`` (with ``gate``, ``label_vs_feature_db`` and the
+``comparison`` at the top level), ``audit.md``, ``examples/*.png`` (original / from features
+/ from labels), ``inverters/<target>_<kind>.safetensors``, ``private/<target>.safetensors``.
 """
 
 from __future__ import annotations
@@ -27,12 +35,13 @@ import numpy as np
 import torch
 
 from gsffs.atomic import png_bytes, write_bytes_atomic, write_json_atomic, write_text_atomic
-from gsffs.audit.config import AuditConfig
+from gsffs.audit.config import GATE_DB, AuditConfig
 from gsffs.audit.inputs import (
     KIND_TITLES,
     ViewMaps,
     check_kinds,
     collect_maps,
+    image_maps,
     split_views,
     subsample,
 )
@@ -65,6 +74,14 @@ class AuditScene:
     private_file: Path
     scene: Scene
     storage: dict
+
+
+@dataclass
+class Corpus:
+    """The attacker's images ([3, H, W] float32) and where each group came from."""
+
+    images: list[torch.Tensor]
+    sources: list[dict]
 
 
 def _unique_names(paths: list[Path]) -> list[str]:
@@ -119,14 +136,8 @@ def load_audit_scene(
     return AuditScene(name, Path(run), model_file, model, private, private_file, scene, storage)
 
 
-def _check_channels(sets: list[ViewMaps], kinds: list[str]) -> None:
-    for kind in kinds:
-        chans = {s.scene_name: s.channels(kind) for s in sets}
-        if len(set(chans.values())) > 1:
-            raise InputError(
-                f"the scenes' {kind} maps have different channel counts {chans}: one inverter "
-                "needs the same feature dim, levels and number of classes in every scene"
-            )
+def _scene_images(scene: Scene, indices: list[int]) -> list[torch.Tensor]:
+    return [torch.from_numpy(scene.load_image(i)).permute(2, 0, 1).contiguous() for i in indices]
 
 
 def _image_metrics(pred: torch.Tensor, target: torch.Tensor) -> dict:
@@ -137,17 +148,45 @@ def _mean(rows: list[dict], key: str) -> float:
     return float(np.mean([r[key] for r in rows])) if rows else float("nan")
 
 
+def _train(kind: str, inputs: list[torch.Tensor], targets: list[torch.Tensor], cfg: AuditConfig,
+           progress: bool, desc: str) -> tuple[UNetInverter, object]:  # fmt: skip
+    torch.manual_seed(cfg.seed)
+    model = UNetInverter(int(inputs[0].shape[0]), cfg.inverter_width, cfg.inverter_depth)
+    history = train_inverter(
+        model,
+        inputs,
+        targets,
+        cfg.iterations,
+        cfg.batch_size,
+        cfg.crop_size,
+        cfg.lr,
+        cfg.lambda_ssim,
+        cfg.flip,
+        cfg.seed,
+        cfg.log_interval,
+        progress,
+        desc=desc,
+    )
+    return model, history
+
+
 def run_audit(
     train_runs: Sequence[str | Path],
-    eval_run: str | Path,
+    eval_runs: str | Path | Sequence[str | Path],
     out: str | Path,
     cfg: AuditConfig,
     progress: bool = True,
     eval_data: str | Path | None = None,
+    corpus: Sequence[str | Path] = (),
 ) -> dict:
-    """Run the inversion attack and the storage audit; returns the report (also written to
-    ``out/audit.json`` and ``out/audit.md``). ``eval_data``: the eval run's scene, if it
-    moved since training."""
+    """Run the inversion attack on every held-out run and the storage audit; returns the
+    report (also written to ``out/audit.json`` and ``out/audit.md``).
+
+    The attacker's corpus: the images of ``corpus`` (scene folders, loaded at
+    ``cfg.corpus_downscale``) and of ``train_runs``. A held-out run also among
+    ``train_runs``, or a single one with no corpus at all, is split in two by camera
+    position: one part's images join the corpus, the other is scored. ``eval_data``: the
+    (single) eval run's scene, if it moved since training."""
     t_start = time.perf_counter()
     kinds = check_kinds(list(cfg.kinds))
     if cfg.n_threads > 0:
@@ -156,156 +195,195 @@ def run_audit(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     say = print if progress else (lambda *a, **k: None)
+    evals = [eval_runs] if isinstance(eval_runs, str | Path) else list(eval_runs)
+    if not evals:
+        raise InputError("the audit needs at least one held-out run")
+    if eval_data is not None and len(evals) > 1:
+        raise InputError("--data names the scene of one eval run; several were given")
 
-    # ---- scenes: distinct runs, the eval run last -------------------------------------------
-    eval_file = resolve_model_path(eval_run).resolve()
-    others, seen, eval_in_train = [], {eval_file}, False
+    # ---- the held-out scenes and the runs whose images only are the attacker's -----------
+    eval_files = {resolve_model_path(r).resolve() for r in evals}
+    train_only, split_files = [], set()
     for run in train_runs:
         f = resolve_model_path(run).resolve()
-        eval_in_train |= f == eval_file
-        if f not in seen:
-            seen.add(f)
-            others.append(Path(run))
-    # The eval scene also trains (or is the only one): split it into two disjoint parts.
-    split_eval = eval_in_train or not others
-    names = _unique_names([*others, Path(eval_run)])
-    scenes = [
-        load_audit_scene(r, n, out, progress, data=eval_data if r is eval_run else None)
-        for r, n in zip([*others, eval_run], names, strict=True)
+        if f in eval_files:
+            split_files.add(f)
+        elif f not in {resolve_model_path(r).resolve() for r in train_only}:
+            train_only.append(Path(run))
+    if not train_only and not corpus and len(evals) == 1:
+        split_files = set(eval_files)
+    folders = [Path(f) for f in corpus]
+    # names that tell every source apart (room_seed0_run, room_seed1_scene, ...)
+    names = _unique_names([*train_only, *map(Path, evals), *folders])
+    eval_names = names[len(train_only) : len(train_only) + len(evals)]
+    folder_names = names[len(train_only) + len(evals) :]
+    targets = [
+        load_audit_scene(r, n, out, progress, data=eval_data)
+        for r, n in zip(evals, eval_names, strict=True)
     ]
-    ev = scenes[-1]
 
-    # ---- views ------------------------------------------------------------------------------
-    all_eval = list(range(len(ev.scene)))
-    split_info = None
-    if split_eval:
-        part_a, part_b, split_info = split_views(ev.scene.centers, all_eval, cfg.split_gap)
-        part_a = subsample(part_a, cfg.max_views_per_scene)
-        part_b = subsample(part_b, cfg.max_views_per_scene)
-        split_info["num_train_views"], split_info["num_eval_views"] = len(part_a), len(part_b)
-        split_info["train_views"] = [ev.scene.names[i] for i in part_a]
-        split_info["eval_views"] = [ev.scene.names[i] for i in part_b]
-    else:
-        part_a, part_b = [], subsample(all_eval, cfg.max_views_per_scene)
-    train_sets_spec = [
-        (s, subsample(list(range(len(s.scene))), cfg.max_views_per_scene)) for s in scenes[:-1]
-    ]
-    if part_a:
-        train_sets_spec.append((ev, part_a))
-    if split_eval and not others:
+    images: list[torch.Tensor] = []
+    sources: list[dict] = []
+    for run, name in zip(train_only, names, strict=False):
+        model_file = resolve_model_path(run)
+        model = SceneModel.load(model_file)
+        scene = load_scene(_data_path(model, model_file), downscale=model.downscale)
+        idx = subsample(list(range(len(scene))), cfg.max_views_per_scene)
+        images += _scene_images(scene, idx)
+        sources.append({"name": name, "kind": "trained run (its images)", "num_views": len(idx)})
+    for folder, name in zip(folders, folder_names, strict=True):
+        scene = load_scene(folder, downscale=cfg.corpus_downscale)
+        idx = subsample(list(range(len(scene))), cfg.max_views_per_scene)
+        images += _scene_images(scene, idx)
+        sources.append({"name": name, "kind": "corpus scene", "num_views": len(idx)})
+    eval_views: dict[str, list[int]] = {}
+    splits: dict[str, dict] = {}
+    for t in targets:
+        all_views = list(range(len(t.scene)))
+        if t.model_file.resolve() in split_files:
+            part_a, part_b, info = split_views(t.scene.centers, all_views, cfg.split_gap)
+            part_a = subsample(part_a, cfg.max_views_per_scene)
+            part_b = subsample(part_b, cfg.max_views_per_scene)
+            info["num_train_views"], info["num_eval_views"] = len(part_a), len(part_b)
+            info["train_views"] = [t.scene.names[i] for i in part_a]
+            info["eval_views"] = [t.scene.names[i] for i in part_b]
+            splits[t.name] = info
+            images += _scene_images(t.scene, part_a)
+            sources.append({"name": t.name, "kind": "one part of a held-out scene",
+                            "num_views": len(part_a)})  # fmt: skip
+            eval_views[t.name] = part_b
+        else:
+            eval_views[t.name] = subsample(all_views, cfg.max_views_per_scene)
+    if len(splits) == len(targets) and not train_only and not corpus:
         mode = "one scene, two disjoint parts by camera position"
-    elif split_eval:
-        mode = "other scenes + one part of the eval scene; evaluated on its other part"
+    elif splits:
+        mode = "corpus + one part of the held-out scene; scored on its other part"
     else:
-        mode = "held-out scene"
-    say(f"[privacy-audit] protocol: {mode}")
+        mode = "held-out scenes"
+    say(f"[privacy-audit] protocol: {mode}; corpus {len(images)} images")
 
-    t0 = time.perf_counter()
-    train_sets = [
-        collect_maps(s.name, s.model, s.private, s.scene, idx, kinds, n_threads, progress)
-        for s, idx in train_sets_spec
-    ]
-    eval_set = collect_maps(
-        ev.name, ev.model, ev.private, ev.scene, part_b, kinds, n_threads, progress
-    )
-    render_s = time.perf_counter() - t0
-    _check_channels([*train_sets, eval_set], kinds)
-    targets = [t for s in train_sets for t in s.targets]
-    say(
-        f"[privacy-audit] maps: {len(targets)} training views, {len(eval_set.targets)} held-out "
-        f"views ({render_s:.0f} s)"
-    )
-
-    # ---- one inverter per kind --------------------------------------------------------------
+    # ---- per target: its maps, its inverters, the scores ---------------------------------
+    mean_rgb = torch.stack([im.mean((1, 2)) for im in images]).mean(0)
     results: dict[str, dict] = {}
-    recon: dict[str, list[torch.Tensor]] = {}
-    for kind in kinds:
-        inputs = [m for s in train_sets for m in s.maps[kind]]
-        torch.manual_seed(cfg.seed)
-        model = UNetInverter(int(inputs[0].shape[0]), cfg.inverter_width, cfg.inverter_depth)
-        say(f"[privacy-audit] training the inverter from {kind} ({inputs[0].shape[0]} channels)")
-        history = train_inverter(
-            model,
-            inputs,
-            targets,
-            cfg.iterations,
-            cfg.batch_size,
-            cfg.crop_size,
-            cfg.lr,
-            cfg.lambda_ssim,
-            cfg.flip,
-            cfg.seed,
-            cfg.log_interval,
-            progress,
-            desc=f"inverter[{kind}]",
+    baselines: dict[str, dict] = {}
+    examples: list[Path] = []
+    shared: dict[str, tuple] = {}  # kind -> (inverter, history): kinds independent of the target
+    render_s = 0.0
+    for t in targets:
+        t0 = time.perf_counter()
+        ev = collect_maps(
+            t.name, t.model, t.private, t.scene, eval_views[t.name], kinds, n_threads, progress
         )
-        weights = out / "inverters" / f"{kind}.safetensors"
-        save_inverter(weights, model, {"input_kind": kind, "config": to_dict(cfg)})
-        recon[kind] = []
-        rows = []
-        for name, x, y in zip(
-            eval_set.view_names, eval_set.maps[kind], eval_set.targets, strict=True
-        ):
-            pred = reconstruct(model, x.float())
-            recon[kind].append(pred)
-            rows.append({"name": name, **_image_metrics(pred, y.permute(1, 2, 0))})
-        results[kind] = {
+        render_s += time.perf_counter() - t0
+        base_rows = [
+            _image_metrics(mean_rgb.expand(*y.shape[1:], 3).contiguous(), y.permute(1, 2, 0))
+            for y in ev.targets
+        ]
+        baselines[t.name] = {"psnr": _mean(base_rows, "psnr"), "ssim": _mean(base_rows, "ssim")}
+        results[t.name], recon = {}, {}
+        for kind in kinds:
+            if kind in shared:
+                model, history = shared[kind]
+            else:
+                inputs = [
+                    image_maps(t.private, im.permute(1, 2, 0), [kind])[kind].to(torch.float16)
+                    for im in images
+                ]
+                say(f"[privacy-audit] {t.name}: inverter from {kind} ({inputs[0].shape[0]} ch)")
+                model, history = _train(kind, inputs, images, cfg, progress, f"inverter[{kind}]")
+                del inputs
+                if kind == "rgb":
+                    shared[kind] = (model, history)
+            stem = kind if kind in shared else f"{t.name}_{kind}"
+            weights = out / "inverters" / f"{stem}.safetensors"
+            save_inverter(weights, model, {"input_kind": kind, "config": to_dict(cfg)})
+            rows = []
+            recon[kind] = []
+            for name, x, y in zip(ev.view_names, ev.maps[kind], ev.targets, strict=True):
+                pred = reconstruct(model, x.float())
+                recon[kind].append(pred)
+                rows.append({"name": name, **_image_metrics(pred, y.permute(1, 2, 0))})
+            r = {
+                "title": KIND_TITLES[kind],
+                "channels": int(ev.channels(kind)),
+                "psnr": _mean(rows, "psnr"),
+                "ssim": _mean(rows, "ssim"),
+                "above_constant_db": _mean(rows, "psnr") - baselines[t.name]["psnr"],
+                "lpips": None,
+                "train_seconds": history.seconds,
+                "final_loss": history.final_loss,
+                "loss_history": {"iterations": history.iterations, "losses": history.losses},
+                "weights": str(weights),
+                "per_image": rows,
+            }
+            results[t.name][kind] = r
+            say(
+                f"[privacy-audit] {t.name} {kind}: PSNR {r['psnr']:.2f} dB "
+                f"({r['above_constant_db']:+.2f} over the constant image), SSIM {r['ssim']:.3f}"
+            )
+        examples += _write_examples(out, ev, recon, kinds, cfg.num_examples)
+        del ev, recon
+
+    summary = {
+        kind: {
             "title": KIND_TITLES[kind],
-            "channels": int(inputs[0].shape[0]),
-            "psnr": _mean(rows, "psnr"),
-            "ssim": _mean(rows, "ssim"),
-            "lpips": None,
-            "train_seconds": history.seconds,
-            "final_loss": history.final_loss,
-            "loss_history": {"iterations": history.iterations, "losses": history.losses},
-            "weights": str(weights),
-            "per_image": rows,
+            "psnr": float(np.mean([results[t][kind]["psnr"] for t in results])),
+            "ssim": float(np.mean([results[t][kind]["ssim"] for t in results])),
+            "above_constant_db": float(
+                np.mean([results[t][kind]["above_constant_db"] for t in results])
+            ),
         }
-        say(
-            f"[privacy-audit] {kind}: PSNR {results[kind]['psnr']:.2f} dB, SSIM "
-            f"{results[kind]['ssim']:.3f} ({history.seconds:.0f} s)"
+        for kind in kinds
+    }
+    gate = {"thresholds_db": dict(GATE_DB), "passed": None}
+    for kind, key in (("rgb", "rgb_above_constant_db"), ("features", "feature_above_constant_db")):
+        gate[key] = summary[kind]["above_constant_db"] if kind in summary else None
+    if all(gate[k] is not None for k in ("rgb_above_constant_db", "feature_above_constant_db")):
+        gate["passed"] = bool(
+            gate["rgb_above_constant_db"] >= GATE_DB["rgb"]
+            and gate["feature_above_constant_db"] >= GATE_DB["features"]
         )
-
-    # A floor to read the numbers against: every pixel the mean training colour.
-    mean_rgb = torch.stack([t.float().mean((1, 2)) for t in targets]).mean(0)
-    base_rows = [
-        _image_metrics(mean_rgb.expand(*y.shape[1:], 3).contiguous(), y.permute(1, 2, 0))
-        for y in eval_set.targets
-    ]
-    baseline = {"psnr": _mean(base_rows, "psnr"), "ssim": _mean(base_rows, "ssim")}
-
-    examples = _write_examples(out, eval_set, recon, kinds, cfg.num_examples)
     comparison = {}
-    if "features" in results and "labels" in results:
-        gap = results["features"]["psnr"] - results["labels"]["psnr"]
+    label_vs_feature = None
+    if "features" in summary and "labels" in summary:
+        label_vs_feature = summary["features"]["psnr"] - summary["labels"]["psnr"]
         comparison = {
-            "label_psnr_below_feature_db": gap,
+            "label_psnr_below_feature_db": label_vs_feature,
+            "per_scene_db": {
+                t: results[t]["features"]["psnr"] - results[t]["labels"]["psnr"] for t in results
+            },
             "target_gap_db": TARGET_GAP_DB,
-            "meets_gap_target": bool(gap >= TARGET_GAP_DB),
-            "label_ssim": results["labels"]["ssim"],
+            "meets_gap_target": bool(label_vs_feature >= TARGET_GAP_DB),
+            "label_ssim": summary["labels"]["ssim"],
             "target_label_ssim_below": TARGET_LABEL_SSIM,
-            "meets_label_ssim_target": bool(results["labels"]["ssim"] < TARGET_LABEL_SSIM),
+            "meets_label_ssim_target": bool(summary["labels"]["ssim"] < TARGET_LABEL_SSIM),
         }
     report = {
         "kind": "gsffs.privacy_audit",
+        "gate": gate,
+        "label_vs_feature_db": label_vs_feature,
+        "comparison": comparison,
         "protocol": {
             "mode": mode,
-            "train_scenes": [
-                {"name": s.name, "run": str(s.run), "num_views": len(idx)}
-                for s, idx in train_sets_spec
+            "attack": "inverters learn from the attacker's images mapped by the target's own "
+            "query-side nets (gsffs.audit.inputs.image_maps); RGB from the images themselves",
+            "corpus": sources,
+            "corpus_images": len(images),
+            "eval_scenes": [
+                {"name": t.name, "run": str(t.run), "num_views": len(eval_views[t.name])}
+                for t in targets
             ],
-            "eval_scene": {"name": ev.name, "run": str(ev.run), "num_views": len(part_b)},
-            "split": split_info,
+            "splits": splits,
             "rendered": {k: KIND_TITLES[k] for k in kinds},
             "targets": "the real images at the same poses (Scene.load_image)",
         },
         "config": to_dict(cfg),
+        "summary": summary,
         "results": results,
-        "baseline_mean_colour": baseline,
-        "comparison": comparison,
+        "baseline_mean_colour": baselines,
         "lpips_note": LPIPS_NOTE,
-        "storage": {s.name: s.storage for s in scenes},
-        "storage_ok": all(s.storage["private_scene"]["ok"] for s in scenes),
+        "storage": {t.name: t.storage for t in targets},
+        "storage_ok": all(t.storage["private_scene"]["ok"] for t in targets),
         "examples": [str(p) for p in examples],
         "seconds": {"render": render_s, "total": time.perf_counter() - t_start},
     }
@@ -344,38 +422,60 @@ def _fmt(v: float | None, digits: int = 2) -> str:
 
 
 def markdown_report(report: dict, out: Path) -> str:
-    """The human report: protocol, the attack table, the comparison, storage, examples."""
-    p = report["protocol"]
-    trains = ", ".join(f"`{s['name']}` ({s['num_views']} views)" for s in p["train_scenes"])
-    ev = p["eval_scene"]
+    """The human report: protocol, the gate, the attack tables, the comparison, storage,
+    examples."""
+    p, cfg = report["protocol"], report["config"]
+    corpus = ", ".join(f"`{s['name']}` ({s['num_views']} images, {s['kind']})" for s in p["corpus"])
     lines = [
         "# Privacy audit: image inversion attack",
         "",
-        f"Protocol: {p['mode']}. Inverters (U-Net, width {report['config']['inverter_width']}, "
-        f"depth {report['config']['inverter_depth']}, {report['config']['iterations']} "
-        f"iterations each) trained on {trains}; scored on `{ev['name']}` "
-        f"({ev['num_views']} views) against the real images.",
+        f"Protocol: {p['mode']}. Attack: {p['attack']}. Inverters (U-Net, width "
+        f"{cfg['inverter_width']}, depth {cfg['inverter_depth']}, {cfg['iterations']} "
+        f"iterations each) learn from {p['corpus_images']} images: {corpus}; scored on "
+        + ", ".join(f"`{e['name']}` ({e['num_views']} views)" for e in p["eval_scenes"])
+        + " against the real images.",
     ]
-    if p["split"]:
-        s = p["split"]
+    for name, s in p["splits"].items():
         lines.append(
-            f"Split: {s['method']}; {s['num_train_views']} train / {s['num_eval_views']} eval "
-            f"views, {s['num_dropped_views']} dropped near the cut (gap {s['gap_fraction']})."
+            f"Split of `{name}`: {s['method']}; {s['num_train_views']} corpus / "
+            f"{s['num_eval_views']} scored views, {s['num_dropped_views']} dropped near the cut "
+            f"(gap {s['gap_fraction']})."
         )
+    g = report["gate"]
+    if g["passed"] is not None:
+        lines += [
+            "",
+            f"**Gate ({'passed' if g['passed'] else 'FAILED'})**: RGB inversion "
+            f"{_fmt(g['rgb_above_constant_db'])} dB above the constant image (needs >= "
+            f"{g['thresholds_db']['rgb']:.0f}), feature inversion "
+            f"{_fmt(g['feature_above_constant_db'])} dB (needs >= "
+            f"{g['thresholds_db']['features']:.0f}), means over the held-out scenes."
+            + ("" if g["passed"] else " The attack is too weak to judge the others."),
+        ]
+    scenes = list(report["results"])
     lines += [
         "",
-        "| input | channels | PSNR (dB) | SSIM | LPIPS | train s |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| input | "
+        + " | ".join(f"{t}: PSNR / SSIM / over constant" for t in scenes)
+        + " | mean PSNR | mean SSIM |",
+        "| --- | " + " | ".join("---" for _ in scenes) + " | --- | --- |",
     ]
-    for r in report["results"].values():
+    for kind, sm in report["summary"].items():
+        cells = [
+            f"{_fmt(r['psnr'])} / {_fmt(r['ssim'], 3)} / {r['above_constant_db']:+.2f}"
+            for r in (report["results"][t][kind] for t in scenes)
+        ]
         lines.append(
-            f"| {r['title']} | {r['channels']} | {_fmt(r['psnr'])} | {_fmt(r['ssim'], 3)} | "
-            f"null | {r['train_seconds']:.0f} |"
+            f"| {sm['title']} | "
+            + " | ".join(cells)
+            + f" | {_fmt(sm['psnr'])} | {_fmt(sm['ssim'], 3)} |"
         )
-    b = report["baseline_mean_colour"]
+    base = report["baseline_mean_colour"]
     lines.append(
-        f"| constant image (mean training colour) | 0 | {_fmt(b['psnr'])} | "
-        f"{_fmt(b['ssim'], 3)} | null | - |"
+        "| constant image (mean corpus colour) | "
+        + " | ".join(f"{_fmt(base[t]['psnr'])} / {_fmt(base[t]['ssim'], 3)} / -" for t in scenes)
+        + f" | {_fmt(float(np.mean([base[t]['psnr'] for t in scenes])))} | "
+        f"{_fmt(float(np.mean([base[t]['ssim'] for t in scenes])), 3)} |"
     )
     lines += ["", report["lpips_note"], ""]
     c = report["comparison"]

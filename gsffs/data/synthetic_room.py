@@ -3,7 +3,10 @@
 No download: a box-shaped room (4 x 5 x 2.6 m) with procedurally textured walls, floor and
 ceiling, a table, boxes and balls, rendered by an analytic ray caster into RGB and metric depth
 along a closed camera loop. Every ``query_every``-th frame is a query, so queries lie between
-mapping views. Deterministic from a seed.
+mapping views. Deterministic from a seed: the seed changes every texture; with ``vary`` it
+also draws the furniture (table, crates, shelf, balls: where, how big, how many), the wall
+materials, the object colours and the light (position, strength, colour), so that a family of
+rooms differs in layout and lighting as well as texture (the privacy audit's attacker corpus).
 
 It is written as a nerfstudio-style ``transforms.json`` (camera-to-world, OpenGL axes) with
 per-frame ``depth_file_path`` (uint16 millimetres) and the split files, so it loads through
@@ -14,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +39,7 @@ class RoomConfig:
     query_every: int = 4
     fov_deg: float = 70.0
     seed: int = 0
+    vary: bool = False  # the seed also draws furniture, wall materials, colours and light
 
 
 # The sizes the embedded runs use; each goes with the training profile "room-<size>"
@@ -222,9 +226,123 @@ SPHERES = [  # (center, radius, surface id)
     (np.array([-0.3, -0.15, 0.86]), 0.08, 11),
     (np.array([1.4, 1.2, 0.3]), 0.3, 11),
 ]
+PALETTE = {  # surface id -> checker colours a, b and checker size (m)
+    6: ((0.35, 0.22, 0.1), (0.55, 0.38, 0.2), 0.1),
+    7: ((0.15, 0.15, 0.18), (0.3, 0.3, 0.35), 0.05),
+    8: ((0.2, 0.45, 0.7), (0.9, 0.85, 0.3), 0.1),
+    9: ((0.8, 0.2, 0.2), (0.95, 0.9, 0.85), 0.15),
+    10: ((0.1, 0.6, 0.3), (0.95, 0.95, 0.9), 0.05),
+    11: ((0.7, 0.3, 0.7), (0.2, 0.2, 0.6), 0.06),
+}
+WALLS = {2: "brick", 3: "poster", 4: "poster", 5: "brick"}  # wall surface id -> material
 
 
-def _shade(pts: np.ndarray, hit: Hit, noise: Noise, seed: int) -> np.ndarray:
+@dataclass(frozen=True)
+class RoomLayout:
+    """What is in the room and how it is lit (the default: the demo's room)."""
+
+    boxes: list = field(default_factory=lambda: list(BOXES))
+    spheres: list = field(default_factory=lambda: list(SPHERES))
+    palette: dict = field(default_factory=lambda: dict(PALETTE))
+    walls: dict = field(default_factory=lambda: dict(WALLS))
+    light: np.ndarray = field(default_factory=lambda: LIGHT.copy())
+    ambient: float = 0.35
+    strength: float = 0.75
+    light_colour: np.ndarray = field(default_factory=lambda: np.ones(3))
+
+
+def room_layout(seed: int, vary: bool) -> RoomLayout:
+    """The demo's room, or (``vary``) furniture, materials and light drawn from ``seed``.
+
+    Drawn furniture keeps clear of the camera loop (an ellipse of radii 1.25 x 1.6 m at
+    1.3-1.6 m height): the table stays inside it, crates and the shelf against the walls.
+    """
+    if not vary:
+        return RoomLayout()
+    rng = np.random.default_rng([seed, 7])
+    boxes, spheres = [], []
+    # the table: a top on four legs, inside the loop
+    cx, cy = rng.uniform(-0.2, 0.2, 2)
+    hx, hy, top = rng.uniform(0.4, 0.65), rng.uniform(0.3, 0.45), rng.uniform(0.62, 0.85)
+    boxes.append((np.array([cx - hx, cy - hy, top - 0.06]), np.array([cx + hx, cy + hy, top]), 6))
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            lx, ly = cx + sx * (hx - 0.05), cy + sy * (hy - 0.05)
+            boxes.append(
+                (
+                    np.array([lx - 0.03, ly - 0.03, 0.0]),
+                    np.array([lx + 0.03, ly + 0.03, top - 0.06]),
+                    7,
+                )
+            )
+    # crates against the walls (outside the loop: |x| > 1.45 or |y| > 1.85)
+    for k in range(int(rng.integers(1, 5))):
+        w, d, h = rng.uniform(0.35, 0.8), rng.uniform(0.35, 0.7), rng.uniform(0.35, 1.1)
+        if rng.random() < 0.5:  # against an x wall
+            x0 = ROOM_MAX[0] - d if rng.random() < 0.5 else ROOM_MIN[0]
+            y0 = rng.uniform(ROOM_MIN[1] + 0.1, ROOM_MAX[1] - 0.1 - w)
+            lo, hi = np.array([x0, y0, 0.0]), np.array([x0 + d, y0 + w, h])
+        else:
+            y0 = ROOM_MAX[1] - d if rng.random() < 0.5 else ROOM_MIN[1]
+            x0 = rng.uniform(ROOM_MIN[0] + 0.1, ROOM_MAX[0] - 0.1 - w)
+            lo, hi = np.array([x0, y0, 0.0]), np.array([x0 + w, y0 + d, h])
+        boxes.append((lo, hi, 8 + k % 2))
+    if rng.random() < 0.7:  # a shelf on one wall
+        z = rng.uniform(0.8, 1.9)
+        if rng.random() < 0.5:
+            x0 = ROOM_MAX[0] - 0.4 if rng.random() < 0.5 else ROOM_MIN[0]
+            y0 = rng.uniform(-2.0, 0.5)
+            boxes.append((np.array([x0, y0, z]), np.array([x0 + 0.4, y0 + 1.5, z + 0.05]), 7))
+        else:
+            y0 = ROOM_MAX[1] - 0.4 if rng.random() < 0.5 else ROOM_MIN[1]
+            x0 = rng.uniform(-1.6, 0.2)
+            boxes.append((np.array([x0, y0, z]), np.array([x0 + 1.4, y0 + 0.4, z + 0.05]), 7))
+    # balls on the table and on the floor by the walls
+    for _ in range(int(rng.integers(1, 4))):
+        r = rng.uniform(0.05, 0.16)
+        pos = np.array(
+            [cx + rng.uniform(-0.7, 0.7) * hx, cy + rng.uniform(-0.7, 0.7) * hy, top + r]
+        )
+        spheres.append((pos, r, 10 + int(rng.integers(0, 2))))
+    for _ in range(int(rng.integers(0, 3))):
+        r = rng.uniform(0.15, 0.35)
+        ang = rng.uniform(0, 2 * math.pi)
+        pos = np.array([1.65 * math.cos(ang), 2.1 * math.sin(ang), r])
+        pos[:2] = np.clip(pos[:2], ROOM_MIN[:2] + r, ROOM_MAX[:2] - r)
+        spheres.append((pos, r, 11))
+    palette = {
+        k: (
+            tuple(rng.uniform(0.05, 0.9, 3)),
+            tuple(rng.uniform(0.1, 1.0, 3)),
+            rng.uniform(0.04, 0.2),
+        )
+        for k in PALETTE
+    }
+    walls = {k: str(rng.choice(["brick", "poster", "plaster"])) for k in WALLS}
+    light = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-2.0, 2.0), rng.uniform(1.9, 2.5)])
+    warm = rng.uniform(-0.15, 0.15)
+    return RoomLayout(
+        boxes,
+        spheres,
+        palette,
+        walls,
+        light,
+        ambient=float(rng.uniform(0.2, 0.45)),
+        strength=float(rng.uniform(0.5, 1.0)),
+        light_colour=np.array([1.0 + warm, 1.0, 1.0 - warm]),
+    )
+
+
+def _plaster_wall(u: np.ndarray, v: np.ndarray, noise: Noise, seed: int) -> np.ndarray:
+    # Painted plaster with a wainscot band: a plain wall beside the brick and poster ones.
+    rng = np.random.default_rng(seed)
+    paint, band = rng.uniform(0.35, 0.9, 3), rng.uniform(0.1, 0.7, 3)
+    n = 0.85 + 0.15 * noise.fractal(np.stack([u * 5, v * 5, np.full_like(u, 3.0)], 1))
+    col = np.where((v < rng.uniform(0.7, 1.1))[:, None], band[None], paint[None]) * n[:, None]
+    return col
+
+
+def _shade(pts: np.ndarray, hit: Hit, noise: Noise, seed: int, layout: RoomLayout) -> np.ndarray:
     col = np.zeros_like(pts)
     s = hit.surface
     masks = {k: s == k for k in range(12)}
@@ -236,26 +354,21 @@ def _shade(pts: np.ndarray, hit: Hit, noise: Noise, seed: int) -> np.ndarray:
     for k, (uu, vv) in {2: (1, 2), 3: (1, 2), 4: (0, 2), 5: (0, 2)}.items():
         if masks[k].any():
             p = pts[masks[k]]
-            if k in (2, 5):
+            material = layout.walls[k]
+            if material == "brick":
                 col[masks[k]] = _brick_texture(p[:, uu] + 7 * k, p[:, vv], noise)
-            else:
+            elif material == "poster":
                 col[masks[k]] = _poster_wall(p[:, uu], p[:, vv], noise, seed + k)
-    palette = {
-        6: ((0.35, 0.22, 0.1), (0.55, 0.38, 0.2), 0.1),
-        7: ((0.15, 0.15, 0.18), (0.3, 0.3, 0.35), 0.05),
-        8: ((0.2, 0.45, 0.7), (0.9, 0.85, 0.3), 0.1),
-        9: ((0.8, 0.2, 0.2), (0.95, 0.9, 0.85), 0.15),
-        10: ((0.1, 0.6, 0.3), (0.95, 0.95, 0.9), 0.05),
-        11: ((0.7, 0.3, 0.7), (0.2, 0.2, 0.6), 0.06),
-    }
-    for k, (a, b, size) in palette.items():
+            else:
+                col[masks[k]] = _plaster_wall(p[:, uu], p[:, vv], noise, seed + k)
+    for k, (a, b, size) in layout.palette.items():
         if masks[k].any():
             col[masks[k]] = _checker(pts[masks[k]], size, a, b, noise)
-    to_light = LIGHT - pts
+    to_light = layout.light - pts
     dist = np.linalg.norm(to_light, axis=1, keepdims=True)
     lambert = np.clip((hit.normal * to_light / dist).sum(1), 0, 1)
-    light = 0.35 + 0.75 * lambert / (1 + 0.08 * dist[:, 0] ** 2)
-    return np.clip(col * light[:, None], 0, 1)
+    light = layout.ambient + layout.strength * lambert / (1 + 0.08 * dist[:, 0] ** 2)
+    return np.clip(col * light[:, None] * layout.light_colour[None], 0, 1)
 
 
 def render_view(
@@ -267,8 +380,11 @@ def render_view(
     width: int,
     height: int,
     seed: int = 0,
+    layout: RoomLayout | None = None,
 ):
-    """RGB [H, W, 3] in [0, 1] and z-depth [H, W] (metres) of the room seen from ``w2c``."""
+    """RGB [H, W, 3] in [0, 1] and z-depth [H, W] (metres) of the room seen from ``w2c``
+    (``layout``: what is in it; default the demo's room)."""
+    layout = layout or RoomLayout()
     c2w = invert_pose(w2c)
     xs, ys = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     d_cam = np.stack([(xs - cx) / fx, (ys - cy) / fy, np.ones_like(xs)], -1).reshape(-1, 3)
@@ -277,12 +393,12 @@ def render_view(
     dirs = dirs_unnorm / norm
     origins = np.broadcast_to(c2w[:3, 3], dirs.shape).copy()
     hit = _intersect_room(origins, dirs)
-    for lo, hi, sid in BOXES:
+    for lo, hi, sid in layout.boxes:
         _intersect_box(origins, dirs, lo, hi, sid, hit)
-    for center, radius, sid in SPHERES:
+    for center, radius, sid in layout.spheres:
         _intersect_sphere(origins, dirs, center, radius, sid, hit)
     pts = origins + hit.t[:, None] * dirs
-    rgb = _shade(pts, hit, Noise(seed), seed)
+    rgb = _shade(pts, hit, Noise(seed), seed, layout)
     depth = hit.t / norm[:, 0]  # distance along the ray -> camera z
     return rgb.reshape(height, width, 3), depth.reshape(height, width)
 
@@ -320,8 +436,9 @@ def generate_room(
     cx, cy = cfg.width / 2 + 0.5, cfg.height / 2 - 0.5  # a principal point off the center
     frames, mapping, query = [], [], []
     poses = trajectory(cfg.n_views)
+    layout = room_layout(cfg.seed, cfg.vary)
     for k, w2c in enumerate(poses):
-        rgb, depth = render_view(w2c, f, f, cx, cy, cfg.width, cfg.height, cfg.seed)
+        rgb, depth = render_view(w2c, f, f, cx, cy, cfg.width, cfg.height, cfg.seed, layout)
         stem = f"frame_{k:04d}"
         write_png_atomic(out / "images" / f"{stem}.png", (rgb * 255 + 0.5).astype(np.uint8))
         mm = np.clip(np.round(depth * 1000), 0, 65534).astype(np.uint16)
