@@ -968,5 +968,67 @@ def demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model", required=True, help="run folder, scene.safetensors, or a private scene"
+    )
+    p.add_argument(
+        "--data", default=None, help="the scene: mapping cameras, and the truth for --poses"
+    )
+    _add_format_option(p)
+    p.add_argument("--split", default="query", help="the pose files' images (default: query)")
+    p.add_argument(
+        "--poses",
+        nargs="+",
+        default=[],
+        metavar="P.txt",
+        help="estimated poses (hloc format), each in its own colour; needs --data",
+    )
+    _add_model_downscale_option(p)
+    p.add_argument("--host", default="127.0.0.1", help="address (default: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="default: 8080; 0 picks a free one")
+    p.add_argument(
+        "--screenshot",
+        default=None,
+        metavar="PNG",
+        help="open the page in headless Chromium, save it as PNG and exit",
+    )
+
+
+@command(
+    "view",
+    "a web viewer (viser) of the splats, labels, cameras and localized poses",
+    _view_arguments,
+)
+def view(args: argparse.Namespace) -> int:
+    from gsffs.outputs import check_output_file
+    from gsffs.viewer import ViewerConfig, start_viewer
+    from gsffs.viewer.server import save_screenshot
+
+    if args.screenshot:
+        inputs = [args.model, args.data, *args.poses]
+        check_output_file(args.screenshot, inputs, what="screenshot")
+        if Path(args.screenshot).suffix.lower() != ".png":
+            raise InputError("the screenshot must be a .png file", args.screenshot)
+    cfg = ViewerConfig(
+        model=args.model,
+        data=args.data,
+        poses=tuple(args.poses),
+        format=args.format,
+        split=args.split,
+        downscale=args.downscale,
+        host=args.host,
+        port=args.port,
+    )
+    with start_viewer(cfg) as viewer:
+        if args.screenshot:
+            save_screenshot(viewer, args.screenshot, show_query=True)
+            print(f"screenshot of {viewer.url} -> {args.screenshot}")
+            return 0
+        print(f"gsffs view: serving {viewer.url} (Ctrl-C stops it)", flush=True)
+        viewer.serve_forever()
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())
