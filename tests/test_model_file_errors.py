@@ -379,3 +379,19 @@ def test_a_file_written_by_save_checkpoint_records_its_format(files):
         assert f.metadata()["gsffs_format"] == "1"
     _, meta = load_checkpoint(files[PRIVATE])
     assert "gsffs_format" not in meta  # the version lives beside the metadata, not in it
+
+
+def test_the_stored_kernel_axes_are_the_ones_loaded(files, tmp_path):
+    """A triplane's kernel orientation ("principal" or "sqrtm") is part of the model: the
+    loader builds the field with the stored one, and refuses an unknown one."""
+    tensors, meta = _read(files[FULL])
+    assert SceneModel.load(files[FULL]).features.triplanes["fine"].axes == "principal"
+    meta["features"]["triplanes"]["fine"]["axes"] = "sqrtm"
+    path = tmp_path / "sqrtm.safetensors"
+    _write(path, tensors, meta)
+    field = SceneModel.load(path).features
+    assert field.triplanes["fine"].axes == "sqrtm" and field.triplanes["coarse"].axes == "principal"
+    meta["features"]["triplanes"]["fine"]["axes"] = "diagonal"
+    _write(path, tensors, meta)
+    with pytest.raises(InputError, match="'diagonal'"):
+        SceneModel.load(path)

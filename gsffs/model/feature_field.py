@@ -119,8 +119,12 @@ class FeatureField(torch.nn.Module):
         from gsffs.configs import from_dict
 
         cfg = from_dict(FeatureConfig, meta["feature_config"])
+        stored = meta.get("triplanes", {})
         triplanes = {
-            lv: TriplaneField.from_tensors(tensors, prefix=f"triplane_{lv}.") for lv in cfg.levels
+            lv: TriplaneField.from_tensors(
+                tensors, prefix=f"triplane_{lv}.", axes=stored.get(lv, {}).get("axes", "principal")
+            )
+            for lv in cfg.levels
         }
         enc_t = {k[len("encoders.") :]: v for k, v in tensors.items() if k.startswith("encoders.")}
         encoders = FeatureEncoders.from_tensors(meta["encoders"], enc_t)

@@ -721,6 +721,8 @@ class TriplaneField(torch.nn.Module):
             raise InputError(f"checkpoint lacks triplane tensor {exc}") from None
         if planes.ndim != 4 or planes.shape[0] != 3 or planes.shape[2] != planes.shape[3]:
             raise InputError(f"triplane planes must be [3, D, R, R], got {tuple(planes.shape)}")
+        if axes not in ("principal", "sqrtm"):
+            raise InputError(f"triplane axes must be 'principal' or 'sqrtm', got {axes!r}")
         field = cls(box, resolution=planes.shape[2], dim=planes.shape[1], init_std=0.0, axes=axes)
         with torch.no_grad():
             field.planes.copy_(planes)
