@@ -186,6 +186,7 @@ def test_protocol_on_one_scene_writes_report_examples_and_weights(runs, tmp_path
     assert r0["labels"]["channels"] // 2 == 6 and r0["features"]["channels"] == 32
     md = (out / "audit.md").read_text()
     assert "PSNR" in md and "LPIPS" in md and "## Storage" in md and "Gate" in md
+    assert "Left to right: original, from features, from labels." in md
     assert len(on_disk["examples"]) == 2
     for png in on_disk["examples"]:
         with Image.open(png) as im:

@@ -519,7 +519,7 @@ def markdown_report(report: dict, out: Path) -> str:
     if problems:
         lines += ["", "Problems:", *problems]
     if report["examples"]:
-        shown = [k for k in ("features", "labels") if k in report["results"]]
+        shown = [k for k in ("features", "labels") if k in report["summary"]]
         lines += [
             "",
             "## Examples",
