@@ -248,19 +248,11 @@ def paired_overhead(client, local, labels, bodies: list[bytes], reps: int) -> di
     }
 
 
-def localizer_replicas() -> list[str]:
-    import ray
-
-    return sorted(
-        a["name"]
-        for a in ray.util.list_named_actors(all_namespaces=True)
-        if a["namespace"] == "serve" and "#SceneLocalizer#" in a["name"]
-    )
-
-
 def wait_replicas(n: int, timeout: float = 120.0) -> float:
     """Wait until ``n`` localizer replicas run; the ``time.monotonic()`` they did."""
     from ray import serve
+
+    from gsffs.service.server import localizer_replicas
 
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -354,7 +346,7 @@ def run(tmp: Path) -> None:
     from gsffs.model.scene_file import PrivateScene
     from gsffs.service.config import ServeConfig
     from gsffs.service.fanout import localize_queries_ray
-    from gsffs.service.server import init_ray, start
+    from gsffs.service.server import init_ray, localizer_replicas, start
     from gsffs.service.wire import localize_request
     from gsffs.threads import set_threads
 

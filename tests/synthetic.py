@@ -202,3 +202,14 @@ def small_joint_config(
         "features.num_pairs": 128,
     }
     return apply_overrides(TRAIN_PROFILES["cpu"], {**base, **extra})
+
+
+def one_line_error(rc: int, err: str, *words: str) -> None:
+    """What the CLI does with bad input: exit 2 and one error line naming each of ``words``
+    (a path, the problem), no traceback."""
+    assert rc == 2, err
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "error:" in ln]
+    assert len(lines) == 1, err
+    for w in words:
+        assert w in lines[0], (w, err)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic import make_scene, small_joint_config
+from synthetic import make_scene, one_line_error, small_joint_config
 
 from gsffs import cli
 from gsffs.data import load_scene
@@ -51,15 +51,6 @@ def _main(capsys, *argv) -> tuple[int, str]:
 
 def _digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _one_line_error(rc: int, err: str, *words: str) -> None:
-    assert rc == 2, err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if "error:" in ln]
-    assert len(lines) == 1, err
-    for w in words:
-        assert w in lines[0], (w, err)
 
 
 # ---- class 1/2: outputs checked before the work, never over an input --------------------------
@@ -104,7 +95,7 @@ def test_outputs_are_checked_before_the_work_and_never_overwrite_inputs(run, tmp
     before = {p: _digest(p) for p in (model_file, tmp_path / "other.safetensors")}
     for argv, words in cases:
         rc, err = _main(capsys, *argv)
-        _one_line_error(rc, err, *words)
+        one_line_error(rc, err, *words)
         assert "[localize]" not in err  # refused before any query ran
     assert before == {p: _digest(p) for p in before}
 
@@ -113,7 +104,7 @@ def test_train_does_not_start_over_in_a_trained_run(run, capsys):
     model_file = run["run"] / "model" / "scene.safetensors"
     before = _digest(model_file)
     rc, err = _main(capsys, "train", "--data", run["data"], "--out", run["run"], "--quiet")
-    _one_line_error(rc, err, "holds a run", "--resume", "--force")
+    one_line_error(rc, err, "holds a run", "--resume", "--force")
     assert _digest(model_file) == before
 
 
@@ -143,7 +134,7 @@ def test_localize_writes_each_query_and_resumes(run, tmp_path, capsys):
     assert list(resumed) == list(full)
     np.testing.assert_allclose(resumed[first], full[first], atol=1e-9)
     rc, err = _main(capsys, *args[:-1], "--set", "fine_steps=4", "--quiet", "--resume")
-    _one_line_error(rc, err, "cannot resume", "other settings (config)")
+    one_line_error(rc, err, "cannot resume", "other settings (config)")
 
 
 def test_render_names_keep_their_folders_and_count_what_exists(run, tmp_path, capsys):
@@ -178,7 +169,7 @@ def test_an_os_error_while_writing_is_one_line(run, tmp_path, capsys, monkeypatc
     monkeypatch.setattr(gsffs.atomic, "write_text_atomic", full_disk)  # the JSON report's
     report = tmp_path / "report.json"
     rc, err = _main(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--json", report)
-    _one_line_error(rc, err, str(report), "No space left on device")
+    one_line_error(rc, err, str(report), "No space left on device")
 
 
 def test_png_files_are_written_whole_and_keep_their_bit_depth(tmp_path):
@@ -210,7 +201,7 @@ def test_evaluate_refuses_files_that_match_nothing(run, tmp_path, capsys):
     write_poses(other, {f"elsewhere/{i}.jpg": w for i, w in enumerate(gt.values())})
     for path, words in ((empty, ("holds no poses",)), (other, ("none of its 2 poses",))):
         rc, err = _main(capsys, "evaluate", "--poses", path, "--data", run["data"])
-        _one_line_error(rc, err, str(path), *words)
+        one_line_error(rc, err, str(path), *words)
 
 
 def test_evaluate_matches_names_by_their_end_and_says_so(run, tmp_path, capsys):
@@ -262,13 +253,13 @@ def test_errors_speak_of_the_command_that_was_run(run, tmp_path, capsys):
     for cmd in ("render", "eval-nvs"):
         extra = ["--out", tmp_path / "r"] if cmd == "render" else []
         rc, err = _main(capsys, cmd, "--model", run["private"], "--data", run["data"], *extra)
-        _one_line_error(rc, err, f"gsffs {cmd} needs the full model", str(run["private"]))
+        one_line_error(rc, err, f"gsffs {cmd} needs the full model", str(run["private"]))
         assert "--mode" not in err
     out = tmp_path / "x.safetensors"
     rc, err = _main(capsys, "export-private", "--model", run["private"], "--out", out)
-    _one_line_error(rc, err, "export-private needs the full model")
+    one_line_error(rc, err, "export-private needs the full model")
     rc, err = _main(capsys, "privacy-audit", "--data", run["data"], "--out", tmp_path / "a")
-    _one_line_error(rc, err, "--eval-scene")
+    one_line_error(rc, err, "--eval-scene")
 
 
 def test_the_run_records_its_data_path_resolved(run):
@@ -347,9 +338,9 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
     ]
     for argv, words in cases:
         rc, err = _main(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)
-        _one_line_error(rc, err, words)
+        one_line_error(rc, err, words)
     rc, err = _main(
         capsys, "export-private", "--model", run["run"], "--out", tmp_path / "p.safetensors",
         "--data", tmp_path / "nowhere",
     )  # fmt: skip
-    _one_line_error(rc, err, "--no-views")
+    one_line_error(rc, err, "--no-views")

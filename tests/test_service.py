@@ -37,6 +37,7 @@ from gsffs.localize.pipeline import Localizer
 from gsffs.localize.query import query_labels
 from gsffs.localize.retrieval import label_descriptor
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
+from gsffs.service.server import localizer_replicas
 from gsffs.train.trainer import Trainer
 
 pytestmark = [
@@ -310,21 +311,13 @@ def test_security_and_validation_answers(server, trained, tmp_path):
         assert token not in text
 
 
-def _localizer_replicas() -> list[str]:
-    return sorted(
-        a["name"]
-        for a in ray.util.list_named_actors(all_namespaces=True)
-        if a["namespace"] == "serve" and "#SceneLocalizer#" in a["name"]
-    )
-
-
 def _wait_for_replicas(n: int, timeout: float = 60.0) -> None:
     from ray import serve
 
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         dep = serve.status().applications["gsffs"].deployments["SceneLocalizer"]
-        if dep.replica_states.get("RUNNING", 0) == n and len(_localizer_replicas()) == n:
+        if dep.replica_states.get("RUNNING", 0) == n and len(localizer_replicas()) == n:
             return
         time.sleep(0.5)
     raise AssertionError(f"{n} localizer replicas not back within {timeout} s")
@@ -340,7 +333,7 @@ def test_replica_killed_under_requests_is_retried_and_restarted(server, trained,
     i = scene.split("query")[0]
     q = nets.labels(scene.load_image(i), scene.cameras[i], "q")
     starts = [perturb_pose(scene.w2c[i], 4.0, 0.05, seed=s) for s in range(32)]
-    names = _localizer_replicas()
+    names = localizer_replicas()
     assert len(names) == 2
     with ThreadPoolExecutor(4) as pool:
         futures = [pool.submit(client.localize_labels, q, None, starts) for _ in range(4)]
@@ -350,7 +343,7 @@ def test_replica_killed_under_requests_is_retried_and_restarted(server, trained,
     assert all(a.status for a in answers)
     assert max(a.record["timing"]["attempts"] for a in answers) >= 2  # one was retried
     _wait_for_replicas(2)
-    assert names[0] not in _localizer_replicas()
+    assert names[0] not in localizer_replicas()
     assert requests.get(f"{server['service'].url}/health").status_code == 200
 
 

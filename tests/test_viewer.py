@@ -20,7 +20,7 @@ import urllib.request
 import numpy as np
 import pytest
 import torch
-from synthetic import make_scene, perturb_pose, small_joint_config
+from synthetic import make_scene, one_line_error, perturb_pose, small_joint_config
 
 from gsffs import cli
 from gsffs.data import load_scene
@@ -220,15 +220,6 @@ def _main(capsys, *argv) -> tuple[int, str]:
     return rc, capsys.readouterr().err
 
 
-def _one_line_error(rc: int, err: str, *words: str) -> None:
-    assert rc == 2, err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if "error:" in ln]
-    assert len(lines) == 1, err
-    for w in words:
-        assert w in lines[0], (w, err)
-
-
 @pytest.fixture
 def busy_port():
     """A port something listens on (closed after the test)."""
@@ -255,7 +246,7 @@ def test_bad_input_gives_one_line_errors(inputs, capsys, tmp_path, busy_port) ->
     ]
     for args, words in cases:
         rc, err = _main(capsys, "view", *args)
-        _one_line_error(rc, err, *words)
+        one_line_error(rc, err, *words)
 
 
 # ---- a real server, a real browser ---------------------------------------------------------

@@ -87,6 +87,20 @@ def serve_running() -> bool:
     return _get_global_client(raise_if_no_controller_running=False) is not None
 
 
+def localizer_replicas() -> list[str]:
+    """The Ray actor names of the running localizer replicas (for health checks, tests and
+    the load benchmark's fault cases)."""
+    import ray
+
+    from gsffs.service.deployments import LOCALIZER
+
+    return sorted(
+        a["name"]
+        for a in ray.util.list_named_actors(all_namespaces=True)
+        if a["namespace"] == "serve" and f"#{LOCALIZER}#" in a["name"]
+    )
+
+
 def init_ray(cfg: ServeConfig, log_to_driver: bool = True) -> None:
     """A local Ray instance (``cfg.num_cpus``, workers at ``cfg.worker_niceness``), or the
     cluster at ``cfg.address``; the caller's SIGTERM handler is kept (``ray.init`` replaces
