@@ -372,23 +372,27 @@ def test_cli_screenshot_of_a_private_scene(inputs, tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_cli_serves_until_ctrl_c(inputs) -> None:
+def test_cli_serves_until_ctrl_c(inputs, tmp_path) -> None:
     """``gsffs view`` prints the URL, serves the page until SIGINT, then exits 130 and
     frees the port."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     argv = [sys.executable, "-m", "gsffs.cli", "view", "--model", str(inputs["run"])]
-    proc = subprocess.Popen(
-        [*argv, "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-    )
+    # Output to files: a pipe nobody reads while the server runs can fill and block it.
+    out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with open(out_path, "w") as out, open(err_path, "w") as err:
+        proc = subprocess.Popen([*argv, "--port", "0"], stdout=out, stderr=err, env=env)
     try:
-        line = proc.stdout.readline()
-        assert "serving http://" in line, (line, proc.stderr.read() if proc.poll() else "")
+        deadline = time.monotonic() + 120
+        while "serving http://" not in out_path.read_text() and proc.poll() is None:
+            assert time.monotonic() < deadline, err_path.read_text()
+            time.sleep(0.1)
+        line = next(ln for ln in out_path.read_text().splitlines() if "serving http://" in ln)
         url = line.split("serving ")[1].split()[0]
         with urllib.request.urlopen(url, timeout=10) as r:
             assert r.status == 200 and b"<html" in r.read().lower()
         proc.send_signal(2)  # SIGINT, as Ctrl-C
-        assert proc.wait(timeout=20) == 130
-        assert "interrupted" in proc.stderr.read()
+        assert proc.wait(timeout=60) == 130, err_path.read_text()
+        assert "interrupted" in err_path.read_text()
         assert _port_closed(int(url.rstrip("/").rsplit(":", 1)[1]))
     finally:
         if proc.poll() is None:
