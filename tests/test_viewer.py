@@ -10,6 +10,7 @@ is absent outside CI; with CI set they fail instead.
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -380,7 +381,15 @@ def test_cli_serves_until_ctrl_c(inputs, tmp_path) -> None:
     # Output to files: a pipe nobody reads while the server runs can fill and block it.
     out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
     with open(out_path, "w") as out, open(err_path, "w") as err:
-        proc = subprocess.Popen([*argv, "--port", "0"], stdout=out, stderr=err, env=env)
+        # Ctrl-C's default action in the child even where this process ignores SIGINT (an
+        # ignored signal stays ignored across exec, and Python then installs no handler)
+        proc = subprocess.Popen(
+            [*argv, "--port", "0"],
+            stdout=out,
+            stderr=err,
+            env=env,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler),
+        )
     try:
         deadline = time.monotonic() + 120
         while "serving http://" not in out_path.read_text() and proc.poll() is None:
