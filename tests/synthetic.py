@@ -213,3 +213,14 @@ def one_line_error(rc: int, err: str, *words: str) -> None:
     assert len(lines) == 1, err
     for w in words:
         assert w in lines[0], (w, err)
+
+
+def run_cli(capsys, *argv) -> tuple[int, str]:
+    """``gsffs.cli.main`` in this process: (exit code, what it wrote to stderr)."""
+    from gsffs import cli
+
+    try:
+        rc = cli.main([str(a) for a in argv])
+    except SystemExit as e:  # argparse refusing an argument
+        rc = e.code
+    return rc, capsys.readouterr().err

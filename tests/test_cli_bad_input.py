@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic import make_scene, one_line_error, small_joint_config
+from synthetic import make_scene, one_line_error, run_cli, small_joint_config
 
 from gsffs import cli
 from gsffs.data import load_scene
@@ -39,14 +39,6 @@ def run(tmp_path_factory):
     Trainer(load_scene(data), cfg, root / "run").train(progress=False)
     export_private(SceneModel.load(root / "run"), root / "private.safetensors")
     return {"data": data, "run": root / "run", "private": root / "private.safetensors"}
-
-
-def _main(capsys, *argv) -> tuple[int, str]:
-    try:
-        rc = cli.main([str(a) for a in argv])
-    except SystemExit as e:  # argparse refusing an argument
-        rc = e.code
-    return rc, capsys.readouterr().err
 
 
 def _digest(path: Path) -> str:
@@ -94,7 +86,7 @@ def test_outputs_are_checked_before_the_work_and_never_overwrite_inputs(run, tmp
     model_file = run["run"] / "model" / "scene.safetensors"
     before = {p: _digest(p) for p in (model_file, tmp_path / "other.safetensors")}
     for argv, words in cases:
-        rc, err = _main(capsys, *argv)
+        rc, err = run_cli(capsys, *argv)
         one_line_error(rc, err, *words)
         assert "[localize]" not in err  # refused before any query ran
     assert before == {p: _digest(p) for p in before}
@@ -103,7 +95,7 @@ def test_outputs_are_checked_before_the_work_and_never_overwrite_inputs(run, tmp
 def test_train_does_not_start_over_in_a_trained_run(run, capsys):
     model_file = run["run"] / "model" / "scene.safetensors"
     before = _digest(model_file)
-    rc, err = _main(capsys, "train", "--data", run["data"], "--out", run["run"], "--quiet")
+    rc, err = run_cli(capsys, "train", "--data", run["data"], "--out", run["run"], "--quiet")
     one_line_error(rc, err, "holds a run", "--resume", "--force")
     assert _digest(model_file) == before
 
@@ -111,29 +103,29 @@ def test_train_does_not_start_over_in_a_trained_run(run, capsys):
 def test_force_overwrites_a_model_file(run, tmp_path, capsys):
     target = tmp_path / "private.safetensors"
     target.write_bytes(run["private"].read_bytes())
-    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", target)
+    rc, err = run_cli(capsys, "export-private", "--model", run["run"], "--out", target)
     assert rc == 2 and "--force" in err
-    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", target, "--force")
+    rc, err = run_cli(capsys, "export-private", "--model", run["run"], "--out", target, "--force")
     assert rc == 0, err
 
 
 def test_localize_writes_each_query_and_resumes(run, tmp_path, capsys):
     out = tmp_path / "poses.txt"
     args = ["localize", "--model", run["run"], "--data", run["data"], "--out", out, *FAST]
-    rc, err = _main(capsys, *args)
+    rc, err = run_cli(capsys, *args)
     assert rc == 0, err
     full = read_poses(out)
     assert len(full) == 2
     # As if the run had been stopped after its first query: the files hold that one only.
     first = next(iter(full))
     write_poses(out, {first: full[first]})
-    rc, err = _main(capsys, *args, "--resume")
+    rc, err = run_cli(capsys, *args, "--resume")
     assert rc == 0, err
     assert "resuming: 1 of 2 queries" in err
     resumed = read_poses(out)
     assert list(resumed) == list(full)
     np.testing.assert_allclose(resumed[first], full[first], atol=1e-9)
-    rc, err = _main(capsys, *args[:-1], "--set", "fine_steps=4", "--quiet", "--resume")
+    rc, err = run_cli(capsys, *args[:-1], "--set", "fine_steps=4", "--quiet", "--resume")
     one_line_error(rc, err, "cannot resume", "other settings (config)")
 
 
@@ -148,7 +140,7 @@ def test_render_names_keep_their_folders_and_count_what_exists(run, tmp_path, ca
     }  # fmt: skip
     assert output_stems(["../../etc/x.png"]) == {"../../etc/x.png": Path("x")}
     out = tmp_path / "renders"
-    rc, err = _main(capsys, "render", "--model", run["run"], "--data", run["data"], "--out", out)
+    rc, err = run_cli(capsys, "render", "--model", run["run"], "--data", run["data"], "--out", out)
     assert rc == 0, err
     files = [p for p in out.rglob("*") if p.is_file()]
     assert not [p for p in files if p.name.startswith(".")]  # no temp files left
@@ -168,7 +160,7 @@ def test_an_os_error_while_writing_is_one_line(run, tmp_path, capsys, monkeypatc
     write_poses(poses, _gt(run))
     monkeypatch.setattr(gsffs.atomic, "write_text_atomic", full_disk)  # the JSON report's
     report = tmp_path / "report.json"
-    rc, err = _main(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--json", report)
+    rc, err = run_cli(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--json", report)
     one_line_error(rc, err, str(report), "No space left on device")
 
 
@@ -200,7 +192,7 @@ def test_evaluate_refuses_files_that_match_nothing(run, tmp_path, capsys):
     other = tmp_path / "other.txt"
     write_poses(other, {f"elsewhere/{i}.jpg": w for i, w in enumerate(gt.values())})
     for path, words in ((empty, ("holds no poses",)), (other, ("none of its 2 poses",))):
-        rc, err = _main(capsys, "evaluate", "--poses", path, "--data", run["data"])
+        rc, err = run_cli(capsys, "evaluate", "--poses", path, "--data", run["data"])
         one_line_error(rc, err, str(path), *words)
 
 
@@ -220,7 +212,7 @@ def test_evaluate_plot_is_written_in_the_format_its_suffix_names(run, tmp_path, 
     poses = tmp_path / "gt.txt"
     write_poses(poses, _gt(run))
     plot = tmp_path / f"curves.{suffix}"
-    rc, err = _main(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--plot", plot)
+    rc, err = run_cli(capsys, "evaluate", "--poses", poses, "--data", run["data"], "--plot", plot)
     assert rc == 0, err
     head = plot.read_bytes()[:8]
     assert {"pdf": b"%PDF", "png": b"\x89PNG", "svg": b"<?xml"}[suffix] in head
@@ -242,7 +234,7 @@ def test_evaluate_plot_is_written_in_the_format_its_suffix_names(run, tmp_path, 
     ],
 )
 def test_bad_arguments_are_refused_by_the_parser(run, tmp_path, capsys, argv, words):
-    rc, err = _main(
+    rc, err = run_cli(
         capsys, "localize", "--model", run["run"], "--data", run["data"], "--out",
         tmp_path / "p.txt", *argv,
     )  # fmt: skip
@@ -252,13 +244,13 @@ def test_bad_arguments_are_refused_by_the_parser(run, tmp_path, capsys, argv, wo
 def test_errors_speak_of_the_command_that_was_run(run, tmp_path, capsys):
     for cmd in ("render", "eval-nvs"):
         extra = ["--out", tmp_path / "r"] if cmd == "render" else []
-        rc, err = _main(capsys, cmd, "--model", run["private"], "--data", run["data"], *extra)
+        rc, err = run_cli(capsys, cmd, "--model", run["private"], "--data", run["data"], *extra)
         one_line_error(rc, err, f"gsffs {cmd} needs the full model", str(run["private"]))
         assert "--mode" not in err
     out = tmp_path / "x.safetensors"
-    rc, err = _main(capsys, "export-private", "--model", run["private"], "--out", out)
+    rc, err = run_cli(capsys, "export-private", "--model", run["private"], "--out", out)
     one_line_error(rc, err, "export-private needs the full model")
-    rc, err = _main(capsys, "privacy-audit", "--data", run["data"], "--out", tmp_path / "a")
+    rc, err = run_cli(capsys, "privacy-audit", "--data", run["data"], "--out", tmp_path / "a")
     one_line_error(rc, err, "--eval-scene")
 
 
@@ -296,7 +288,7 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
     from gsffs.localize.query import load_query_labels
 
     out = tmp_path / "labels"
-    rc, err = _main(
+    rc, err = run_cli(
         capsys, "query-labels", "--model", run["private"], "--data", run["data"], "--out", out
     )
     assert rc == 0, err
@@ -309,15 +301,15 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
     # A server's view: the private scene with its mapping cameras and the label files, no
     # data folder; the poses are those of privacy localization of the query images.
     private = tmp_path / "served.safetensors"
-    rc, err = _main(capsys, "export-private", "--model", run["run"], "--out", private)
+    rc, err = run_cli(capsys, "export-private", "--model", run["run"], "--out", private)
     assert rc == 0, err
     assert len(PrivateScene.load(private).views) == len(load_scene(run["data"]).split("mapping"))
     served, from_images = tmp_path / "served.txt", tmp_path / "images.txt"
-    rc, err = _main(
+    rc, err = run_cli(
         capsys, "localize", "--model", private, "--query-labels", out, "--out", served, *FAST
     )
     assert rc == 0, err
-    rc, err = _main(
+    rc, err = run_cli(
         capsys, "localize", "--model", run["run"], "--data", run["data"], "--mode", "privacy",
         "--out", from_images, *FAST,
     )  # fmt: skip
@@ -337,9 +329,9 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
         (["--model", private, "--query-labels", out, "--workers", "2"], "--workers"),
     ]
     for argv, words in cases:
-        rc, err = _main(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)
+        rc, err = run_cli(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)
         one_line_error(rc, err, words)
-    rc, err = _main(
+    rc, err = run_cli(
         capsys, "export-private", "--model", run["run"], "--out", tmp_path / "p.safetensors",
         "--data", tmp_path / "nowhere",
     )  # fmt: skip

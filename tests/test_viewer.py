@@ -21,7 +21,7 @@ import urllib.request
 import numpy as np
 import pytest
 import torch
-from synthetic import make_scene, one_line_error, perturb_pose, small_joint_config
+from synthetic import make_scene, one_line_error, perturb_pose, run_cli, small_joint_config
 
 from gsffs import cli
 from gsffs.data import load_scene
@@ -213,14 +213,6 @@ def test_private_scene_shows_labels_only(inputs) -> None:
 # ---- bad input, through the CLI -------------------------------------------------------------
 
 
-def _main(capsys, *argv) -> tuple[int, str]:
-    try:
-        rc = cli.main([str(a) for a in argv])
-    except SystemExit as e:  # argparse refusing an argument
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
 @pytest.fixture
 def busy_port():
     """A port something listens on (closed after the test)."""
@@ -246,7 +238,7 @@ def test_bad_input_gives_one_line_errors(inputs, capsys, tmp_path, busy_port) ->
         (["--model", run, "--screenshot", tmp_path], ("is a folder",)),
     ]
     for args, words in cases:
-        rc, err = _main(capsys, "view", *args)
+        rc, err = run_cli(capsys, "view", *args)
         one_line_error(rc, err, *words)
 
 
