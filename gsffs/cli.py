@@ -948,6 +948,172 @@ def privacy_audit(args: argparse.Namespace) -> int:
     return 0 if report["storage_ok"] else 1
 
 
+# ---- serve / query -------------------------------------------------------------------------
+
+
+def _serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenes", required=True, help="folder of private scene files (id = stem)")
+    p.add_argument("--tokens", required=True, help="JSON file {scene id: bearer token}")
+    p.add_argument("--host", default="127.0.0.1", help="listen address (default: 127.0.0.1)")
+    p.add_argument("--port", type=positive_int, default=8000, help="HTTP port (default: 8000)")
+    p.add_argument(
+        "--replicas", type=positive_int, default=1, help="localizer replicas (default: 1)"
+    )
+    p.add_argument(
+        "--max-replicas",
+        type=positive_int,
+        default=None,
+        help="autoscale between --replicas and this many, by load",
+    )
+    p.add_argument(
+        "--address", default=None, metavar="RAY", help="join this Ray cluster (default: local)"
+    )
+    p.add_argument(
+        "--threads", type=positive_int, default=1, help="threads per replica (default: 1)"
+    )
+    p.add_argument(
+        "--num-cpus", type=positive_int, default=None, help="CPUs of the local Ray instance"
+    )
+    from gsffs.localize.config import LOCALIZE_PROFILES
+
+    p.add_argument(
+        "--profile",
+        default="cpu",
+        choices=list(LOCALIZE_PROFILES),
+        help="refinement schedule (default: cpu)",
+    )
+    _add_set_option(p, "override a refinement setting, e.g. --set fine_steps=60")
+    p.add_argument(
+        "--max-request-mib",
+        type=positive_float,
+        default=8.0,
+        help="larger requests are refused with 413 (default: 8)",
+    )
+    p.add_argument("--text-logs", action="store_true", help="Serve's logs as text, not JSON")
+
+
+@command(
+    "serve",
+    "serve privacy localization over HTTP on Ray Serve: private scenes, clients send labels",
+    _serve_arguments,
+)
+def serve(args: argparse.Namespace) -> int:
+    from gsffs.configs import parse_set_args
+    from gsffs.service.config import ServeConfig
+    from gsffs.service.server import serve_forever
+
+    cfg = ServeConfig(
+        scenes=Path(args.scenes),
+        tokens=Path(args.tokens),
+        host=args.host,
+        port=args.port,
+        address=args.address,
+        replicas=args.replicas,
+        max_replicas=args.max_replicas,
+        threads=args.threads,
+        num_cpus=args.num_cpus,
+        profile=args.profile,
+        overrides=parse_set_args(args.overrides),
+        max_request_bytes=int(args.max_request_mib * 1024 * 1024),
+        json_logs=not args.text_logs,
+    )
+    serve_forever(cfg)
+    return 0
+
+
+def _camera_option(text: str) -> tuple[float, float, float, float]:
+    """argparse type: fx,fy,cx,cy (pixels, at the images' size on disk)."""
+    import math
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected fx,fy,cx,cy (4 numbers > 0), got {text!r}")
+    return values
+
+
+def _query_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://127.0.0.1:8000")
+    p.add_argument("--scene", required=True, metavar="ID", help="the scene's id on the server")
+    p.add_argument("--token", default=None, help="the scene's bearer token (default: $GSFFS_TOKEN)")
+    p.add_argument("--out", required=True, help="pose file to write (hloc, world-to-camera)")
+    p.add_argument(
+        "images",
+        nargs="*",
+        metavar="IMAGES",
+        help="image files (with --camera), or image names of --data (default: its split)",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", default=None, help="scene folder: names and intrinsics from it")
+    src.add_argument(
+        "--camera",
+        type=_camera_option,
+        default=None,
+        metavar="FX,FY,CX,CY",
+        help="pinhole intrinsics of the IMAGES at their size on disk (undistorted images)",
+    )
+    _add_format_option(p)
+    p.add_argument("--split", default="query", help="with --data: the images of this split")
+    p.add_argument("--init-poses", default=None, help="initial poses (hloc pose file)")
+    p.add_argument(
+        "--cache", default=None, metavar="DIR", help="client nets cache (default: ~/.cache/gsffs)"
+    )
+    p.add_argument(
+        "--jobs", type=positive_int, default=1, help="queries in flight at once (default: 1)"
+    )
+    p.add_argument(
+        "--retries", type=positive_int, default=8, help="tries per request on 503 (default: 8)"
+    )
+    p.add_argument("--quiet", action="store_true")
+
+
+@command(
+    "query",
+    "localize images through a gsffs server: label maps computed here, the image never sent",
+    _query_arguments,
+)
+def query(args: argparse.Namespace) -> int:
+    import os
+
+    from gsffs.client import RetryPolicy, ServiceClient, ServiceError, images_scene
+    from gsffs.client import localize_images as localize_through
+    from gsffs.geometry import read_poses
+    from gsffs.outputs import check_output_file
+
+    check_output_file(args.out, [args.data, args.init_poses, *args.images], what="pose file")
+    token = args.token or os.environ.get("GSFFS_TOKEN", "")
+    client = ServiceClient(
+        args.server, args.scene, token, args.cache, RetryPolicy(attempts=args.retries)
+    )
+    try:
+        nets = client.nets()
+        if args.data is not None:
+            from gsffs.data import load_scene
+
+            scene = load_scene(args.data, format=args.format, downscale=nets.downscale)
+            indices = [scene.index(n) for n in args.images] or scene.split(args.split)
+            if not indices:
+                raise InputError(f"the scene has no images in split {args.split!r}", args.data)
+        else:
+            scene = images_scene(args.images, args.camera, nets.downscale)
+            indices = list(range(len(scene)))
+        init = read_poses(args.init_poses) if args.init_poses else None
+        poses, records = localize_through(
+            client, scene, indices, args.out, init, args.jobs, progress=not args.quiet
+        )
+    except ServiceError as e:
+        print(f"gsffs query: error: {e}", file=sys.stderr)
+        return EXIT_INPUT_ERROR if 400 <= e.status < 500 else 1
+    secs = [r["timing"]["server_s"] for r in records]
+    print(
+        f"localized {len(poses)} images through {args.server} (scene {args.scene}), "
+        f"{sum(secs) / max(len(secs), 1):.2f} s per query on the server -> {args.out}"
+    )
+    return 0
+
+
 # ---- demo ----------------------------------------------------------------------------------
 
 
