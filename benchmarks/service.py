@@ -20,7 +20,10 @@ instance with 2 CPUs and the service of ``gsffs.service.server.start``:
   beside ``localize_queries`` in this process, with the poses compared.
 
     python benchmarks/service.py [--requests 24] [--clients 4] [--rounds 3]
-        [--json benchmarks/results/service.json]
+        [--upload-private FILE --upload-data DIR] [--json benchmarks/results/service.json]
+
+* upload: the bytes of a localize request per query against the JPEG of its image, on the
+  benchmark's scene and, with ``--upload-private`` / ``--upload-data``, on a real one.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import json
 import os
 import secrets
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -41,7 +45,6 @@ import numpy as np
 from common import write_report
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMAND = "python benchmarks/service.py --json benchmarks/results/service.json"
 
 
 def _synthetic():
@@ -314,6 +317,52 @@ def bad_requests(url: str, token: str, other: str, body: dict, limit: int) -> li
     return out
 
 
+def upload_sizes(private, scene, indices: list[int]) -> dict:
+    """Bytes a client uploads per query (the localize request: label maps as PNG, intrinsics)
+    against the image it keeps: its file on disk, and a JPEG (quality 90) at its native size
+    and at the working resolution the labels are computed at. Medians over ``indices``."""
+    import io
+
+    from PIL import Image
+
+    from gsffs.localize.query import query_labels
+    from gsffs.service.wire import localize_request
+
+    rows = []
+    for i in indices:
+        image = scene.load_image(i)
+        q = query_labels(private.encoders, image, scene.cameras[i], scene.names[i])
+        body = json.dumps(localize_request(q.labels, q.num_classes, q.camera, q.name)).encode()
+
+        def jpeg(img: Image.Image) -> int:
+            buf = io.BytesIO()
+            img.convert("RGB").save(buf, format="JPEG", quality=90)
+            return buf.tell()
+
+        with Image.open(scene.image_paths[i]) as native:
+            native_jpeg = jpeg(native)
+            native_size = native.size
+        working = Image.fromarray((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
+        rows.append(
+            {
+                "request": len(body),
+                "image_file": scene.image_paths[i].stat().st_size,
+                "jpeg_native": native_jpeg,
+                "jpeg_working": jpeg(working),
+            }
+        )
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    return {
+        "queries": len(rows),
+        "native_size": list(native_size),
+        "working_size": [scene.cameras[indices[0]].width, scene.cameras[indices[0]].height],
+        "num_classes": private.num_classes,
+        "median_bytes": med,
+        "request_vs_jpeg_native": med["request"] / med["jpeg_native"],
+        "request_vs_jpeg_working": med["request"] / med["jpeg_working"],
+    }
+
+
 def main() -> None:
     """Parse the options and run the benchmark in a temporary folder (removed at the end)."""
     import shutil
@@ -334,6 +383,12 @@ def run(tmp: Path) -> None:
     ap.add_argument("--rounds", type=int, default=3, help="1- / 2-replica alternations")
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--upload-private",
+        default=None,
+        help="also measure the upload per query on this private scene (e.g. a trained fox's)",
+    )
+    ap.add_argument("--upload-data", default=None, help="its data folder (its query split)")
     args = ap.parse_args()
 
     import ray
@@ -469,11 +524,19 @@ def run(tmp: Path) -> None:
     fan_same = all(np.allclose(got[n], want[n], atol=1e-9) for n in want)
     ray.shutdown()
 
+    uploads = {"benchmark scene": upload_sizes(private, scene, list(range(len(scene))))}
+    if args.upload_private:
+        real = PrivateScene.load(args.upload_private)
+        real_scene = load_scene(args.upload_data, downscale=real.downscale)
+        uploads[Path(args.upload_data).name] = upload_sizes(
+            real, real_scene, real_scene.split("query") or list(range(len(real_scene)))
+        )
+
     qps1 = statistics.median(r["qps"] for r in load[1])
     qps2 = statistics.median(r["qps"] for r in load[2])
     runs = [*load[1], *load[2], kill_run, restart_run]
     report = {
-        "command": COMMAND,
+        "command": " ".join(["python benchmarks/service.py", *sys.argv[1:]]),
         "scene": "tiny synthetic (8 views, 64x48, tests' training)"
         if not args.private
         else str(args.private),
@@ -499,6 +562,7 @@ def run(tmp: Path) -> None:
             "ray_2_replicas_s": fan_ray_s,
             "same_poses": fan_same,
         },  # fmt: skip
+        "upload": uploads,
         "lost_total": sum(r["lost"] for r in runs),
         "failed_total": sum(r["failed"] for r in runs) + overhead["pairs"] - overhead["ok"],
         "bad_mismatches": sum(b["want"] != b["got"] for b in bad),
@@ -574,7 +638,23 @@ def markdown(r: dict, args) -> str:
         f"* Fan-out of {f['queries']} queries: in process {f['in_process_s']:.1f} s, "
         f"`localize_queries_ray` on 2 replicas {f['ray_2_replicas_s']:.1f} s (with the "
         f"deployment's start-up and teardown); same poses: {f['same_poses']}.",
+        "",
+        "Upload per query (medians): the localize request (label maps as PNG, intrinsics) "
+        "against the image the client keeps.",
+        "",
+        "| scene | native / working size | classes | request | image file | JPEG q90 native "
+        "| JPEG q90 working | request / JPEG native |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    kib = lambda b: f"{b / 1024:.1f} KiB"  # noqa: E731
+    for name, u in r["upload"].items():
+        m = u["median_bytes"]
+        lines.append(
+            f"| {name} ({u['queries']} queries) | {u['native_size'][0]}x{u['native_size'][1]} / "
+            f"{u['working_size'][0]}x{u['working_size'][1]} | {u['num_classes']} | "
+            f"{kib(m['request'])} | {kib(m['image_file'])} | {kib(m['jpeg_native'])} | "
+            f"{kib(m['jpeg_working'])} | {u['request_vs_jpeg_native']:.3f} |"
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -55,16 +55,24 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 
 def write_json_atomic(path: str | Path, data: object) -> None:
     """Strict JSON: NaN and +-Inf (e.g. the error of a query without an estimate) become null."""
-    write_text_atomic(path, json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n")
 
 
-def _finite(x: object) -> object:
+def strict_json(x: object) -> object:
+    """``x`` as strict JSON values: numpy scalars and arrays to Python, NaN and +-Inf to None
+    (JSON has no non-finite numbers), dict keys to strings."""
+    import numpy as np
+
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    elif isinstance(x, np.generic):
+        x = x.item()
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {str(k): strict_json(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
+        return [strict_json(v) for v in x]
     return x
 
 

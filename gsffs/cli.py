@@ -517,7 +517,23 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
     _add_model_downscale_option(p)
     p.add_argument("--out", required=True, help="pose file to write (timing JSON goes beside it)")
     p.add_argument(
-        "--workers", type=positive_int, default=1, help="parallel processes (threads divided)"
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="parallel processes (threads divided), or Ray replicas with --engine ray",
+    )
+    p.add_argument(
+        "--engine",
+        default="processes",
+        choices=("processes", "ray"),
+        help="how --workers run: local processes (default), or the service's Ray Serve "
+        "replicas (privacy mode; labels computed here, poses refined by the replicas)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="RAY",
+        help="with --engine ray: join this Ray cluster (default: a local Ray instance)",
     )
     p.add_argument(
         "--resume",
@@ -577,6 +593,13 @@ def localize(args: argparse.Namespace) -> int:
         raise InputError(f"label maps localize in privacy mode, not --mode {mode}")
     if args.query_labels and args.workers > 1:
         raise InputError("--workers does not apply to --query-labels (one process)")
+    if args.engine == "ray" and (mode != "privacy" or args.query_labels):
+        raise InputError(
+            "--engine ray localizes query images in privacy mode (the replicas hold the "
+            "private scene): give --mode privacy and --data, without --query-labels"
+        )
+    if args.address is not None and args.engine != "ray":
+        raise InputError("--address joins a Ray cluster: it needs --engine ray")
     if args.data is None and not args.query_labels:
         raise InputError("give --data (the scene with the query images) or --query-labels")
     model = load_model(args.model)
@@ -646,6 +669,7 @@ def localize(args: argparse.Namespace) -> int:
             {
                 **settings,
                 "workers": args.workers,
+                "engine": args.engine,
                 "initial_poses": str(init_file),
                 "queries": [records[n] for n in done],
             },
@@ -669,6 +693,18 @@ def localize(args: argparse.Namespace) -> int:
                 label_starts,
                 progress=not args.quiet,
                 on_result=on_result,
+            )
+        elif args.engine == "ray":
+            from gsffs.service.fanout import localize_queries_ray
+
+            localize_queries_ray(
+                localizer,
+                todo,
+                starts,
+                replicas=args.workers,
+                address=args.address,
+                progress=not args.quiet,
+                on_result=lambda i, w2c, info: on_result(scene.names[i], w2c, info),
             )
         else:
             localize_queries(

@@ -116,7 +116,7 @@ def load_bundle(path: str | Path, scene: str | None = None) -> ClientNets:
     shape and dtype) before the nets are built."""
     from gsffs.checkpoint import load_checkpoint
     from gsffs.model.encoders import EncoderConfig
-    from gsffs.model.scene_file import ENCODER_RULES, LEVELS, _encoder_module
+    from gsffs.model.scene_file import ENCODER_RULES, LEVELS, encoders_from_config
     from gsffs.model.validate import MetaSpec, Validator, above, at_least
 
     path = Path(path)
@@ -143,7 +143,7 @@ def load_bundle(path: str | Path, scene: str | None = None) -> ClientNets:
         v.add(f"is the bundle of scene {meta['scene']!r}, not {scene!r}")
     v.config(EncoderConfig, meta["encoders"], "encoders", ENCODER_RULES)
     v.done()
-    specs = v.module("encoders.", lambda: _encoder_module(meta["encoders"]), "encoders")
+    specs = v.module("encoders.", lambda: encoders_from_config(meta["encoders"]), "encoders")
     v.done()
     v.tensors(tensors, specs, lambda names: f"holds tensors beyond the nets: {names[:5]}")
     enc = {k[len("encoders.") :]: t for k, t in tensors.items()}

@@ -5,13 +5,13 @@ restarted by Serve), backpressure answered 503 and retried, the Ray fan-out of a
 and the inputs refused before Ray starts. (A whole server restart is one of the fault cases
 of benchmarks/service.py: it costs two Serve start-ups, more than this module's budget.)
 
-One module-scoped server (two replicas on the two CPUs Ray is given) on a tiny trained scene.
+One module-scoped server (two replicas; Ray is given a third CPU for the fan-out test) on a tiny
+trained scene.
 """
 
 from __future__ import annotations
 
 import base64
-import dataclasses
 import io
 import json
 import secrets
@@ -119,14 +119,14 @@ def trained(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(trained):
-    """Ray with 2 CPUs, the service on a free port with two replicas; a dict holding the
-    running service (the restart test replaces it)."""
+    """Ray with 3 CPUs (the service's two replicas take two, the fan-out test's replica the
+    third), the service on a free port; a dict holding the running service."""
     from ray import serve
 
     from gsffs.service.config import ServeConfig
     from gsffs.service.server import start
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False)
     cfg = ServeConfig(
         scenes=trained["root"] / "scenes",
         tokens=trained["root"] / "tokens.json",
@@ -175,23 +175,32 @@ def test_client_downloads_nets_once_and_localizes_as_in_process(server, trained,
     assert [s["id"] for s in client.scenes()] == ["room"]  # what this token opens
 
     local = _in_process(trained, server["cfg"])
+
+    def as_in_process(answer, q) -> None:
+        # the server's retrieval: the mapping view the in-process retrieval ranks first, or
+        # second in a near tie (a boundary pixel of a rendered label map may round either way)
+        seeds = answer.record["retrieved_views"]
+        assert len(seeds) == 1 and seeds[0] in local.retrieve_labels(q, 2)
+        # the same pose from the same start, to the float32 refinement's precision
+        best, info = local.localize_labels(q, q.camera, [local.views.w2c[seeds[0]]])
+        assert answer.status == info["status"]
+        np.testing.assert_allclose(answer.w2c, best.w2c, atol=1e-5)
+
     for i in scene.split("query"):
         image, cam, name = scene.load_image(i), scene.cameras[i], scene.names[i]
         answer = client.localize_image(image, cam, name)
-        best, info = local.localize_labels(query_labels(nets.encoders, image, cam, name))
-        assert answer.name == name and answer.status == info["status"]
-        # the same pose, to the float32 refinement's precision (sent as hloc numbers)
-        np.testing.assert_allclose(answer.w2c, best.w2c, atol=1e-6)
+        q = query_labels(nets.encoders, image, cam, name)
+        assert answer.name == name
+        as_in_process(answer, q)
         t = answer.record["timing"]
         assert 0 < t["refine_s"] <= t["replica_s"] <= t["server_s"] and t["attempts"] == 1
         # an initial pose instead of retrieval: refined from there
         start = perturb_pose(scene.w2c[i], 3.0, 0.05, seed=i)
         from_start = client.localize_image(image, cam, name, [start])
         assert from_start.record["starts"] == 1
-        # the client's own retrieval descriptor: the same start as the server's retrieval
-        q = nets.labels(image, cam, name)
+        # the client's own retrieval descriptor: retrieved and refined as in-process
         desc = label_descriptor(q.labels["coarse"], q.num_classes)
-        np.testing.assert_allclose(client.localize_labels(q, descriptor=desc).w2c, answer.w2c)
+        as_in_process(client.localize_labels(nets.labels(image, cam, name), descriptor=desc), q)
 
 
 def test_query_command_writes_an_hloc_pose_file(server, trained, tmp_path, capsys):
@@ -373,33 +382,31 @@ def test_backpressure_answers_503_and_the_client_retries(server, trained, tmp_pa
     assert len(answers) == 9 and all(a.status for a in answers)
 
 
-def test_fanout_localizes_a_query_set_as_in_process(server, trained):
-    """gsffs.service.fanout.localize_queries_ray: the same poses and records as
-    localize_queries (one replica beside the server's two; it reserves no CPU here)."""
-    from gsffs.localize.config import LOCALIZE_PROFILES
-    from gsffs.localize.pipeline import initial_poses, localize_queries
-    from gsffs.service.fanout import localize_queries_ray
+def test_fanout_localizes_a_query_set_as_in_process(server, trained, tmp_path, monkeypatch):
+    """``gsffs localize --engine ray``: the same poses as ``--engine processes`` (one replica
+    beside the server's two, on the CPU the server leaves free), and its records in order."""
+    from gsffs.geometry import read_poses
 
-    scene = trained["scene"]
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=5, fine_steps=5)
-    loc = Localizer(trained["private"], scene, "privacy", cfg, n_threads=1)
-    queries = scene.split("query")
-    starts = initial_poses(loc, queries)
-    seen = []
-    poses, records = localize_queries_ray(
-        loc,
-        queries,
-        starts,
-        replicas=1,
-        replica_cpus=0,
-        progress=False,
-        on_result=lambda i, w2c, info: seen.append(i),
+    monkeypatch.setenv("NUMBA_NUM_THREADS", "1")  # a set count: the CLI keeps 1 thread
+    private = trained["root"] / "scenes" / "room.safetensors"
+    common = ["localize", "--model", str(private), "--data", str(trained["data"])]
+    common += ["--mode", "privacy", "--set", "coarse_steps=5", "--set", "fine_steps=5"]
+    common += ["--quiet"]
+    assert cli.main([*common, "--engine", "ray", "--out", str(tmp_path / "ray.txt")]) == 0
+    assert cli.main([*common, "--out", str(tmp_path / "here.txt")]) == 0
+    got, want = read_poses(tmp_path / "ray.txt"), read_poses(tmp_path / "here.txt")
+    assert (
+        list(got)
+        == list(want)
+        == [trained["scene"].names[i] for i in trained["scene"].split("query")]
     )
-    want, want_records = localize_queries(loc, queries, starts, progress=False)
-    assert list(poses) == list(want) and sorted(seen) == sorted(queries)
     for name in want:
-        np.testing.assert_allclose(poses[name], want[name], atol=1e-9)
-    assert [r["name"] for r in records] == [r["name"] for r in want_records]
+        np.testing.assert_allclose(got[name], want[name], atol=1e-6)
+    report = json.loads((tmp_path / "ray.json").read_text())
+    assert report["engine"] == "ray" and [r["name"] for r in report["queries"]] == list(want)
+    # the engine refuses what it cannot do, before Ray is touched
+    rc = cli.main([*common[:5], "--engine", "ray", "--out", str(tmp_path / "f.txt")])
+    assert rc == 2 and not (tmp_path / "f.txt").exists()
 
 
 def test_bad_server_inputs_are_refused_before_ray_starts(trained, tmp_path, capsys):

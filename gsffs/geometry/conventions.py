@@ -65,7 +65,7 @@ def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
 
     from gsffs.geometry.so3 import matrix_to_quat
 
-    return matrix_to_quat(torch.as_tensor(np.asarray(r, dtype=np.float64))).numpy()
+    return matrix_to_quat(torch.from_numpy(np.array(r, dtype=np.float64))).numpy()
 
 
 # Quaternions are stored unit to a few decimals; within this they are normalised, beyond it

@@ -160,13 +160,15 @@ class Localizer:
 
     def retrieve(self, image: np.ndarray, k: int) -> list[int]:
         """The k mapping views (indices into ``self.views``) most similar to ``image``."""
-        return self._nearest(self._descriptor(image), k)
+        return self.nearest_views(self._descriptor(image), k)
 
     def retrieve_labels(self, q: QueryLabels, k: int) -> list[int]:
         """Like :meth:`retrieve`, from the label maps a client sent (privacy mode)."""
-        return self._nearest(self._label_descriptor(q), k)
+        return self.nearest_views(self._label_descriptor(q), k)
 
-    def _nearest(self, desc: np.ndarray, k: int) -> list[int]:
+    def nearest_views(self, desc: np.ndarray, k: int) -> list[int]:
+        """The k mapping views whose retrieval descriptors are nearest ``desc`` (a descriptor
+        of this localizer's kind, e.g. a client's own label descriptor)."""
         return [int(j) for j in top_k(desc[None], self._database(), k)[0]]
 
     # ---- refinement -----------------------------------------------------------------------
@@ -271,15 +273,21 @@ class Localizer:
     ) -> tuple[RefineResult, dict]:
         """Privacy localization from what a client sends: its label maps and intrinsics
         (``camera``, default: the one the label maps carry). ``starts``: initial poses
-        (default: the retrieved mapping poses, ``cfg.top_k``)."""
+        (default: the retrieved mapping poses, ``cfg.top_k``, whose indices into
+        ``self.views`` the record gives as ``retrieved_views``)."""
         t0 = time.perf_counter()
         camera = camera or q.camera
         if camera is None:
             raise InputError(f"query {name!r}: no intrinsics given and none in its label maps")
+        retrieved = None
         if starts is None:
-            starts = [self.views.w2c[j] for j in self.retrieve_labels(q, self.cfg.top_k)]
+            retrieved = self.retrieve_labels(q, self.cfg.top_k)
+            starts = [self.views.w2c[j] for j in retrieved]
         results = _refine_starts(self, self.label_levels(q, camera), starts, on_step)
-        return self._record(name, results, t0)
+        best, info = self._record(name, results, t0)
+        if retrieved is not None:  # which mapping views seeded the refinement
+            info["retrieved_views"] = retrieved
+        return best, info
 
     def _record(
         self, name: str, results: list[RefineResult], t0: float

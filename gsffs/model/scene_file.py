@@ -470,7 +470,7 @@ ENCODER_RULES: dict[str, Rule] = {
 }
 
 
-def _encoder_module(config: dict) -> FeatureEncoders:
+def encoders_from_config(config: dict) -> FeatureEncoders:
     """The encoders ``FeatureEncoders.from_tensors`` builds before it loads the weights."""
     cfg = EncoderConfig.from_dict(config)
     if cfg.backbone == "dinov2" and cfg.dinov2_config is None:
@@ -533,7 +533,7 @@ def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | P
     enc_k = encoders.get("num_classes", EncoderConfig.num_classes)
     if enc_k != k:  # the label renders and the heads' logits would not line up
         v.add(f"metadata 'encoders.num_classes' is {enc_k}, but 'num_classes' is {k}")
-    encoder_specs = v.module("encoders.", lambda: _encoder_module(encoders), "encoders")
+    encoder_specs = v.module("encoders.", lambda: encoders_from_config(encoders), "encoders")
     v.done()
     v.symbols["N"] = (meta["num_gaussians"], "metadata num_gaussians")
     specs = _private_geometry() + _map_views()
@@ -590,7 +590,9 @@ def validate_scene(tensors: dict[str, torch.Tensor], meta: dict, path: str | Pat
                     f"'{where}.{key}' is {getattr(cfg, key)}"
                 )
         specs += v.module(
-            "encoders.", lambda: _encoder_module(meta["features"]["encoders"]), "features.encoders"
+            "encoders.",
+            lambda: encoders_from_config(meta["features"]["encoders"]),
+            "features.encoders",
         )
         v.done()
         levels = list(cfg.levels)

@@ -33,6 +33,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from ray import serve
 
+from gsffs.atomic import strict_json
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.localize.config import LocalizeConfig
@@ -46,21 +47,6 @@ logger = logging.getLogger("ray.serve")
 
 LOCALIZER = "SceneLocalizer"
 INGRESS = "Ingress"
-
-
-def _jsonable(x):
-    """Strict JSON of a localization record: numpy to Python, NaN / inf to null."""
-    from gsffs.atomic import _finite
-
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    return _finite(x)
 
 
 def _warm_up(localizer, private) -> None:
@@ -151,14 +137,16 @@ class SceneLocalizer:
         labels = {lv: np.array(m) for lv, m in query["labels"].items()}
         q = QueryLabels(labels, cam.width, cam.height, query["num_classes"], cam, query["name"])
         try:
-            starts = query.get("starts")
+            starts, retrieved = query.get("starts"), None
             if starts is None and query.get("descriptor") is not None:
                 # the client's own descriptor instead of the one of its coarse map
-                idx = loc._nearest(np.asarray(query["descriptor"]), loc.cfg.top_k)
-                starts = [loc.views.w2c[j] for j in idx]
+                retrieved = loc.nearest_views(np.asarray(query["descriptor"]), loc.cfg.top_k)
+                starts = [loc.views.w2c[j] for j in retrieved]
             best, info = loc.localize_labels(q, cam, starts, query["name"])
         except InputError as exc:
             return {"error": exc.problem}
+        if retrieved is not None:
+            info["retrieved_views"] = retrieved
         return {
             "w2c": best.w2c,
             "info": info,
@@ -374,7 +362,7 @@ class Ingress:
         info = out["info"]
         fields.update(refine_s=round(info["seconds"], 6), replica=out["replica"])
         return JSONResponse(
-            _jsonable(
+            strict_json(
                 {
                     "scene": scene_id,
                     "name": req.name,
@@ -383,6 +371,7 @@ class Ingress:
                     "loss": info["final_loss"],
                     "initial_loss": info["initial_loss"],
                     "starts": info["starts"],
+                    "retrieved_views": info.get("retrieved_views"),
                     "levels": info["levels"],
                     "timing": {
                         "refine_s": info["seconds"],

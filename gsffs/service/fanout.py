@@ -105,7 +105,7 @@ def localize_queries_ray(
             try:
                 for k, fut in enumerate(asyncio.as_completed(tasks), 1):
                     i, out = await fut
-                    w2c, info = out["w2c"], out["info"]
+                    w2c, info = np.array(out["w2c"]), out["info"]  # writable, off the store
                     poses[scene.names[i]], records[i] = w2c, info
                     if on_result is not None:
                         on_result(i, w2c, info)

@@ -24,6 +24,7 @@ The answer (200)::
 
     {"scene": id, "name": .., "pose": [qw, qx, qy, qz, tx, ty, tz], "status": "ok",
      "loss": final, "initial_loss": .., "starts": n, "levels": [..],
+     "retrieved_views": [mapping view indices that seeded it] | null (the request's starts),
      "timing": {"refine_s": .., "replica_s": .., "server_s": .., "attempts": 1}}
 
 Errors are ``{"error": "what is wrong", "field": "camera.fx" | null}`` with 401 / 403
