@@ -6,16 +6,20 @@ Runs the ``gsffs localize`` refinement (Localizer, cpu profile) on a trained run
 per mode and perturbation, the median rotation / relative translation error after refinement
 and the share of queries that end within 2 deg / 2 % of the scene distance (and within
 5 deg / 5 %). The perturbations are seeded per query, so every mode sees the same starts.
-Writes JSON + a markdown table.
+``--search off on`` runs each row without and with the search before the refinement
+(``LocalizeConfig.search``). Per row also: how many queries report "ok", how many of those
+ended farther than 5 deg / 5 % (a wrong "ok"), and the confidences of the queries that
+converged and of those that did not. Writes JSON + a markdown table.
 
     python benchmarks/convergence_basin.py --run RUN [--data PATH] [--downscale 8]
         [--modes feature privacy] [--degrees 5 10 20] [--shift-per-degree 0.01]
-        [--threads 2] [--json benchmarks/results/convergence_basin_fox.json]
+        [--search off on] [--threads 2] [--json benchmarks/results/convergence_basin_fox.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -44,7 +48,6 @@ def perturbed(w2c: np.ndarray, deg: float, shift: float, rng: np.random.Generato
 
 
 def run(args: argparse.Namespace) -> dict:
-    from gsffs.geometry import rotation_error_deg, translation_error
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.pipeline import Localizer
 
@@ -52,49 +55,60 @@ def run(args: argparse.Namespace) -> dict:
     queries = scene.split("query")
     rows = []
     for mode in args.modes:
-        loc = Localizer(model, scene, mode, LOCALIZE_PROFILES["cpu"], n_threads=args.threads)
-        for deg in args.degrees:
-            shift = args.shift_per_degree * deg * loc.distance
-            t0 = time.perf_counter()
-            errors = []
-            for k, i in enumerate(queries):
-                gt = scene.w2c[i]
-                init = perturbed(gt, deg, shift, np.random.default_rng([int(deg * 1000), k]))
-                best, _ = loc.localize(i, [init])
-                errors.append(
-                    (
-                        rotation_error_deg(best.w2c, gt),
-                        translation_error(best.w2c, gt) / loc.distance,
-                    )
-                )
-            e = np.array(errors)
-            row = {
-                "mode": mode,
-                "start_deg": deg,
-                "start_t_rel": shift / loc.distance,
-                "median_r_deg": float(np.median(e[:, 0])),
-                "median_t_rel": float(np.median(e[:, 1])),
-                "within_2": float(np.mean((e[:, 0] < 2) & (e[:, 1] < 0.02))),
-                "within_5": float(np.mean((e[:, 0] < 5) & (e[:, 1] < 0.05))),
-                "seconds_per_query": (time.perf_counter() - t0) / len(queries),
-                "r_deg": e[:, 0].tolist(),
-                "t_rel": e[:, 1].tolist(),
-            }
-            rows.append(row)
-            print(
-                f"[basin] {mode} {deg:g} deg / {100 * row['start_t_rel']:.0f} %: median "
-                f"{row['median_r_deg']:.2f} deg / {100 * row['median_t_rel']:.2f} %, within "
-                f"2 deg / 2 %: {100 * row['within_2']:.0f} %",
-                flush=True,
-            )
-    return {
-        "data": str(args.data),
-        "downscale": args.downscale,
-        "run": str(args.run),
-        "threads": args.threads,
-        "queries": len(queries),
-        "rows": rows,
+        for search in args.search:
+            cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search=search == "on")
+            loc = Localizer(model, scene, mode, cfg, n_threads=args.threads)
+            for deg in args.degrees:
+                rows.append(_row(loc, scene, queries, mode, search, deg, args.shift_per_degree))
+
+
+def _row(loc, scene, queries, mode: str, search: str, deg: float, per_degree: float) -> dict:
+    from gsffs.geometry import rotation_error_deg, translation_error
+
+    shift = per_degree * deg * loc.distance
+    t0 = time.perf_counter()
+    errors, statuses, confidences = [], [], []
+    for k, i in enumerate(queries):
+        gt = scene.w2c[i]
+        init = perturbed(gt, deg, shift, np.random.default_rng([int(deg * 1000), k]))
+        best, info = loc.localize(i, [init])
+        errors.append(
+            (rotation_error_deg(best.w2c, gt), translation_error(best.w2c, gt) / loc.distance)
+        )
+        statuses.append(info["status"])
+        confidences.append(info["confidence"])
+    e = np.array(errors)
+    near = (e[:, 0] < 2) & (e[:, 1] < 0.02)
+    far = ~((e[:, 0] < 5) & (e[:, 1] < 0.05))
+    ok = np.array([s == "ok" for s in statuses])
+    conf = np.array([np.nan if c is None else c for c in confidences])
+    row = {
+        "mode": mode,
+        "search": search,
+        "start_deg": deg,
+        "start_t_rel": shift / loc.distance,
+        "median_r_deg": float(np.median(e[:, 0])),
+        "median_t_rel": float(np.median(e[:, 1])),
+        "within_2": float(np.mean(near)),
+        "within_5": float(np.mean(~far)),
+        "ok": int(ok.sum()),
+        "ok_but_far": int((ok & far).sum()),  # a wrong "ok": the status must catch these
+        "far_not_ok": int((~ok & far).sum()),
+        "confidence_converged": [float(c) for c in conf[near]],
+        "confidence_far": [float(c) for c in conf[far]],
+        "seconds_per_query": (time.perf_counter() - t0) / len(queries),
+        "r_deg": e[:, 0].tolist(),
+        "t_rel": e[:, 1].tolist(),
+        "status": statuses,
     }
+    print(
+        f"[basin] {mode} search {search} {deg:g} deg / {100 * row['start_t_rel']:.0f} %: "
+        f"median {row['median_r_deg']:.2f} deg / {100 * row['median_t_rel']:.2f} %, within "
+        f"2 deg / 2 %: {100 * row['within_2']:.0f} %, ok {row['ok']} (far {row['ok_but_far']}), "
+        f"{row['seconds_per_query']:.1f} s / query",
+        flush=True,
+    )
+    return row
 
 
 def markdown(report: dict) -> str:
@@ -103,15 +117,22 @@ def markdown(report: dict) -> str:
         f"{report['queries']} queries, localization profile cpu, {report['threads']} thread(s); "
         "starts = true pose rotated about a random axis and moved in a random direction.",
         "",
-        "| mode | start (deg / % of scene dist) | median R after (deg) | median t after (%) "
-        "| within 2 deg / 2 % | within 5 deg / 5 % | s / query |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| mode | search | start (deg / % of scene dist) | median R after (deg) "
+        "| median t after (%) | within 2 deg / 2 % | within 5 deg / 5 % "
+        "| ok (of them > 5 deg / 5 %) | confidence: converged / far (median) | s / query |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+
+    def med(values: list) -> str:
+        return f"{np.median(values):.2f}" if values else "-"
+
     for r in report["rows"]:
         lines.append(
-            f"| {r['mode']} | {r['start_deg']:g} / {100 * r['start_t_rel']:.0f} "
+            f"| {r['mode']} | {r['search']} | {r['start_deg']:g} / {100 * r['start_t_rel']:.0f} "
             f"| {r['median_r_deg']:.2f} | {100 * r['median_t_rel']:.2f} "
             f"| {100 * r['within_2']:.0f} % | {100 * r['within_5']:.0f} % "
+            f"| {r['ok']} ({r['ok_but_far']}) "
+            f"| {med(r['confidence_converged'])} / {med(r['confidence_far'])} "
             f"| {r['seconds_per_query']:.1f} |"
         )
     return "\n".join(lines) + "\n"
@@ -124,6 +145,7 @@ def main() -> None:
     add_trained_run_arguments(ap)
     ap.add_argument("--modes", nargs="+", default=["feature", "privacy"])
     ap.add_argument("--degrees", nargs="+", type=float, default=[5.0, 10.0, 20.0])
+    ap.add_argument("--search", nargs="+", choices=["off", "on"], default=["off", "on"])
     ap.add_argument(
         "--shift-per-degree",
         type=float,

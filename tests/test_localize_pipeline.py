@@ -82,6 +82,49 @@ def test_privacy_refinement_reduces_the_pose_error_3x(trained):
     assert r1 < r0 / 3 and t1 < t0 / 3, (r0, r1, t0, t1)
 
 
+def _near(trial: dict, scene, deg: float, frac: float) -> bool:
+    dist = scene.scale_facts()["median_camera_distance"]
+    return trial["r_after"] < deg and trial["t_after"] < frac * dist
+
+
+@pytest.mark.parametrize("mode, at_least", [("feature", 5), ("privacy", 4)])
+def test_the_search_converges_from_30_degrees(trained, mode, at_least):
+    """Starts 30 deg / 10 % off: refinement alone ends within 2 deg / 2 % in 0-1 of the six
+    trials; with the search (cfg.search) 6 (feature) and 5 (privacy) of six did. A trial
+    that ends farther off says so."""
+    scene, model, private = trained
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search=True)
+    localizer = Localizer(model if mode == "feature" else private, scene, mode, cfg, n_threads=1)
+    trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
+    near = [_near(t, scene, 2.0, 0.02) for t in trials]
+    assert sum(near) >= at_least, [(t["r_after"], t["info"]["status"]) for t in trials]
+    for t in trials:
+        assert _near(t, scene, 5.0, 0.05) or t["info"]["status"] != "ok", t["info"]
+        assert t["info"]["levels"][0]["level"] == "search (coarse)"
+        assert 0.0 <= t["info"]["confidence"] <= 1.0
+
+
+@pytest.mark.parametrize("mode", ["feature", "privacy"])
+def test_a_refinement_that_did_not_converge_says_so(trained, mode):
+    """Without the search, from 30 deg off every trial ends far from the truth and from 5 deg
+    off most converge: a trial that ended farther than 5 deg / 5 % may not report "ok" (the
+    probe or the confidence catches it), one that converged does, with a higher confidence
+    than any that did not."""
+    scene, model, private = trained
+    localizer = Localizer(
+        model if mode == "feature" else private, scene, mode, LOCALIZE_PROFILES["cpu"], 1
+    )
+    trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
+    trials += perturbed_trials(localizer, scene)  # 5 deg / 8 %
+    far = [t for t in trials if not _near(t, scene, 5.0, 0.05)]
+    near = [t for t in trials if _near(t, scene, 2.0, 0.02)]
+    assert len(far) >= 4 and len(near) >= 4, "start farther off to test this"
+    assert all(t["info"]["status"] != "ok" for t in far), [t["info"]["status"] for t in far]
+    assert all(t["info"]["status"] == "ok" for t in near), [t["info"] for t in near]
+    lowest = min(t["info"]["confidence"] for t in near)
+    assert lowest > max(t["info"]["confidence"] for t in far)
+
+
 def test_private_file_and_in_memory_private_view_agree(trained):
     """Localizing from the exported file = from the full model in privacy mode (the export
     loses nothing the privacy pipeline needs)."""

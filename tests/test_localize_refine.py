@@ -11,7 +11,7 @@ from gsffs.configs import apply_overrides
 from gsffs.data import load_scene
 from gsffs.geometry import camera_center, rotation_error_deg, translation_error
 from gsffs.localize.objectives import photometric_objective
-from gsffs.localize.refine import Level, refine_pose, scene_bounds
+from gsffs.localize.refine import FLAT_RISE, Level, refine_pose, scene_bounds
 from gsffs.model.scene_file import SceneModel
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
@@ -111,3 +111,72 @@ def test_a_start_outside_the_bounds_is_still_refined(trained, optimizer):
 def test_unknown_optimizer_is_refused():
     with pytest.raises(ValueError, match="optimizer must be one of"):
         refine_pose(np.eye(4), [], 1.0, optimizer="sgd")
+
+
+# ---- is the estimate a minimum? (refine.probe_minimum) -------------------------------------
+
+TARGET = perturb_pose(np.eye(4), deg=10.0, shift=0.3, seed=3)
+
+
+def bowl(translation_weight: float = 100.0):
+    """1 + a quadratic in the pose's distance to TARGET (weights make 1-unit probes rise by
+    a few per cent); ``translation_weight`` 0: the translation is not determined."""
+    target = torch.as_tensor(TARGET, dtype=torch.float32)
+
+    def objective(w2c: torch.Tensor) -> torch.Tensor:
+        rotation = ((w2c[:3, :3] - target[:3, :3]) ** 2).sum()
+        translation = ((w2c[:3, 3] - target[:3, 3]) ** 2).sum()
+        return 1.0 + 100.0 * rotation + translation_weight * translation
+
+    return objective
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_a_refinement_that_reaches_the_minimum_is_ok(optimizer):
+    init = perturb_pose(TARGET, deg=3.0, shift=0.05, seed=1)
+    steps, lr = {"adam": (300, 0.5), "lbfgs": (40, 1.0)}[optimizer]
+    res = refine_pose(init, [Level("x", bowl(), steps, lr)], 1.0, optimizer=optimizer)
+    assert res.status == "ok", (res.status, res.probe)
+    assert res.probe is not None and res.probe.minimum and res.probe.sharpness > FLAT_RISE
+    assert res.probe.evaluations == 13 and len(res.probe.rises) == 6
+    assert rotation_error_deg(res.w2c, TARGET) < 0.1
+
+
+def test_an_objective_that_does_not_determine_the_pose_is_not_converged():
+    """Rotation only: any translation is as good, the estimate is not a determined pose."""
+    init = perturb_pose(TARGET, deg=3.0, shift=0.05, seed=1)
+    res = refine_pose(
+        init, [Level("x", bowl(translation_weight=0.0), 40, 1.0)], 1.0, optimizer="lbfgs"
+    )
+    assert rotation_error_deg(res.w2c, TARGET) < 0.1  # what is determined converged
+    assert res.status == "not_converged: flat", res.probe
+    # the three translation axes are the flat ones, the rotation axes rise
+    assert max(res.probe.rises[:3]) < FLAT_RISE < min(res.probe.rises[3:])
+
+
+def test_a_pose_on_a_slope_is_not_a_minimum():
+    """A level stopped early (here: after one step) leaves the pose on the slope."""
+    init = perturb_pose(TARGET, deg=10.0, shift=0.3, seed=2)
+    res = refine_pose(init, [Level("x", bowl(), 1, 0.01)], 1.0, optimizer="adam")
+    assert res.status == "not_converged: not a minimum", res.probe
+    assert not res.probe.minimum
+
+
+def test_the_probe_can_be_turned_off_and_keeps_the_levels_status():
+    init = perturb_pose(TARGET, deg=10.0, shift=0.3, seed=2)
+    res = refine_pose(init, [Level("x", bowl(), 1, 0.01)], 1.0, optimizer="adam", probe=False)
+    assert res.status == "ok" and res.probe is None
+
+
+def test_confidence_is_the_last_levels_agreement_at_the_estimate():
+    seen = []
+
+    def agreement(w2c: torch.Tensor) -> float:
+        seen.append(w2c.clone())
+        return 0.75
+
+    init = perturb_pose(TARGET, deg=3.0, shift=0.05, seed=1)
+    levels = [Level("a", bowl(), 20, 1.0), Level("b", bowl(), 20, 1.0, agreement=agreement)]
+    res = refine_pose(init, levels, 1.0, optimizer="lbfgs")
+    assert res.confidence == 0.75 and len(seen) == 1
+    assert np.allclose(seen[0].numpy(), res.w2c, atol=1e-6)

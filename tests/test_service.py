@@ -176,15 +176,24 @@ def test_client_downloads_nets_once_and_localizes_as_in_process(server, trained,
 
     local = _in_process(trained, server["cfg"])
 
-    def as_in_process(answer, q) -> None:
-        # the server's retrieval: the mapping view the in-process retrieval ranks first, or
-        # second in a near tie (a boundary pixel of a rendered label map may round either way)
-        seeds = answer.record["retrieved_views"]
-        assert len(seeds) == 1 and seeds[0] in local.retrieve_labels(q, 2)
-        # the same pose from the same start, to the float32 refinement's precision
-        best, info = local.localize_labels(q, q.camera, [local.views.w2c[seeds[0]]])
-        assert answer.status == info["status"]
-        np.testing.assert_allclose(answer.w2c, best.w2c, atol=1e-5)
+    def as_in_process(answer, q, start=None) -> None:
+        if start is None:
+            # the server's retrieval: the mapping view the in-process retrieval ranks first,
+            # or second in a near tie (a boundary pixel of a rendered label map may round
+            # either way)
+            seeds = answer.record["retrieved_views"]
+            assert len(seeds) == 1 and seeds[0] in local.retrieve_labels(q, 2)
+            start = local.views.w2c[seeds[0]]
+        best, info = local.localize_labels(q, q.camera, [start])
+        # the same objective at the same start: the same labels arrived and render the same
+        first = [lv["first_loss"] for lv in answer.record["levels"]][:1]
+        assert first == pytest.approx([lv["first_loss"] for lv in info["levels"]][:1], 1e-6)
+        if answer.record["retrieved_views"] is None:
+            # From a start near the truth the refinement contracts: the same pose to the
+            # float32 refinement's precision. (From a retrieved start ~20 deg off, eight
+            # iterations do not converge, and a float32 rounding can send two runs apart.)
+            assert answer.status == info["status"]
+            np.testing.assert_allclose(answer.w2c, best.w2c, atol=1e-5)
 
     for i in scene.split("query"):
         image, cam, name = scene.load_image(i), scene.cameras[i], scene.names[i]
@@ -198,6 +207,7 @@ def test_client_downloads_nets_once_and_localizes_as_in_process(server, trained,
         start = perturb_pose(scene.w2c[i], 3.0, 0.05, seed=i)
         from_start = client.localize_image(image, cam, name, [start])
         assert from_start.record["starts"] == 1
+        as_in_process(from_start, q, start)
         # the client's own retrieval descriptor: retrieved and refined as in-process
         desc = label_descriptor(q.labels["coarse"], q.num_classes)
         as_in_process(client.localize_labels(nets.labels(image, cam, name), descriptor=desc), q)
@@ -385,13 +395,19 @@ def test_backpressure_answers_503_and_the_client_retries(server, trained, tmp_pa
 def test_fanout_localizes_a_query_set_as_in_process(server, trained, tmp_path, monkeypatch):
     """``gsffs localize --engine ray``: the same poses as ``--engine processes`` (one replica
     beside the server's two, on the CPU the server leaves free), and its records in order."""
-    from gsffs.geometry import read_poses
+    from gsffs.geometry import read_poses, write_poses
 
     monkeypatch.setenv("NUMBA_NUM_THREADS", "1")  # a set count: the CLI keeps 1 thread
     private = trained["root"] / "scenes" / "room.safetensors"
+    scene = trained["scene"]
+    # starts near the truth, where the refinement contracts (see as_in_process)
+    starts = {
+        scene.names[i]: perturb_pose(scene.w2c[i], 3.0, 0.05, i) for i in scene.split("query")
+    }
+    write_poses(tmp_path / "starts.txt", starts)
     common = ["localize", "--model", str(private), "--data", str(trained["data"])]
     common += ["--mode", "privacy", "--set", "coarse_steps=5", "--set", "fine_steps=5"]
-    common += ["--quiet"]
+    common += ["--init-poses", str(tmp_path / "starts.txt"), "--quiet"]
     assert cli.main([*common, "--engine", "ray", "--out", str(tmp_path / "ray.txt")]) == 0
     assert cli.main([*common, "--out", str(tmp_path / "here.txt")]) == 0
     got, want = read_poses(tmp_path / "ray.txt"), read_poses(tmp_path / "here.txt")

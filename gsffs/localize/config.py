@@ -37,6 +37,24 @@ class LocalizeConfig:
     # "encoder" (GeM of coarse features) | "thumbnail" | "labels" (label-map histograms, the
     # privacy mode's: no image of the map read) | "auto" (labels in privacy mode, else encoder)
     retrieval: str = "auto"
+    # Probe the estimate (refine.probe_minimum: 13 forward renders at the fine level); a
+    # query that is not at a determined minimum gets status "not_converged: ...".
+    probe: bool = True
+    # A result whose confidence (the fine level's agreement: the share of the query's pixels
+    # the render explains, refine.RefineResult.confidence) is below this is "not_converged:
+    # low confidence". A floor, not a calibration: the share reachable at the true pose is
+    # lower where the query shows what the scene does not hold (a background).
+    min_confidence: float = 0.2
+    # Search before refining (localize.search): each start and its look / orbit / roll / dolly
+    # neighbours at these angles, and poses between it and the nearest mapping cameras, scored
+    # by the first level's agreement, then a pattern search of up to ``search_rounds`` rounds
+    # from half the smallest angle down to 2 deg; the best ``search_keep`` are refined at the
+    # first level and the best of those goes on to the next levels. Off: every start is
+    # refined (the paper).
+    search: bool = False
+    search_angles: tuple[float, ...] = (15.0, 30.0)
+    search_keep: int = 2
+    search_rounds: int = 8
 
 
 LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")

@@ -8,6 +8,8 @@ below ``max_distortion``; ``mask`` (True = use) removes sky / user-masked pixels
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from gsffs.geometry.camera import PinholeCamera
@@ -109,3 +111,53 @@ def label_objective(
         return nll[valid].mean()
 
     return objective
+
+
+def label_agreement(
+    splats: Splats,
+    one_hot: torch.Tensor,
+    labels2d: torch.Tensor,
+    camera: PinholeCamera,
+    min_alpha: float = 0.5,
+    mask: torch.Tensor | None = None,
+    n_threads: int | None = None,
+) -> Callable[[torch.Tensor], float]:
+    """``agreement(w2c)``: the share of the query's pixels whose label the render's argmax
+    repeats where it covers them (alpha above ``min_alpha``; an uncovered pixel disagrees):
+    the privacy mode's confidence, an inlier ratio in [0, 1] that does not depend on the
+    smoothing or the number of classes as the CE does. Query pixels no pose can explain
+    (a background the scene has no Gaussians for) bound it below 1 at the true pose."""
+    target = labels2d.long()
+
+    def agreement(w2c: torch.Tensor) -> float:
+        with torch.no_grad():
+            out = rasterize(*splats, one_hot, w2c, camera, n_threads=n_threads)
+        hit = (out.render.argmax(-1) == target) & _valid(out, min_alpha, mask)
+        return float(hit.float().sum() / (mask.sum() if mask is not None else hit.numel()))
+
+    return agreement
+
+
+def feature_agreement(
+    splats: Splats,
+    features: torch.Tensor,
+    f2d: torch.Tensor,
+    camera: PinholeCamera,
+    min_alpha: float = 0.5,
+    mask: torch.Tensor | None = None,
+    n_threads: int | None = None,
+) -> Callable[[torch.Tensor], float]:
+    """``agreement(w2c)``: the cosine similarity of rendered and query features, averaged
+    over the query's pixels with 0 where the render does not cover them (alpha at most
+    ``min_alpha``): the feature mode's confidence, counting coverage as
+    :func:`label_agreement` does."""
+    target = f2d.permute(1, 2, 0).detach()
+
+    def agreement(w2c: torch.Tensor) -> float:
+        with torch.no_grad():
+            out = rasterize(*splats, features, w2c, camera, n_threads=n_threads)
+        cos = (torch.nn.functional.normalize(out.render, dim=-1) * target).sum(-1)
+        cos = torch.where(_valid(out, min_alpha, mask), cos, torch.zeros_like(cos))
+        return float(cos.sum() / (mask.sum() if mask is not None else cos.numel()))
+
+    return agreement

@@ -20,7 +20,13 @@ from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.geometry.conventions import camera_center
 from gsffs.localize.config import MODES, RETRIEVALS, LocalizeConfig
-from gsffs.localize.objectives import feature_objective, label_objective, photometric_objective
+from gsffs.localize.objectives import (
+    feature_agreement,
+    feature_objective,
+    label_agreement,
+    label_objective,
+    photometric_objective,
+)
 from gsffs.localize.query import QueryLabels, query_labels
 from gsffs.localize.refine import (
     OPTIMIZERS,
@@ -31,6 +37,7 @@ from gsffs.localize.refine import (
     scene_bounds,
 )
 from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
+from gsffs.localize.search import search
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, load_model
 from gsffs.render import rasterize
 from gsffs.threads import adapt_threads, set_threads, user_set_threads
@@ -197,15 +204,10 @@ class Localizer:
             if lv not in self.channels:
                 continue
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
-            obj = feature_objective(
-                self.splats,
-                self.channels[lv],
-                enc[lv][0],
-                level_cam,
-                cfg.min_alpha,
-                n_threads=self.n_threads,
-            )
-            out.append(Level(lv, obj, *steps[lv]))
+            args = (self.splats, self.channels[lv], enc[lv][0], level_cam, cfg.min_alpha)
+            obj = feature_objective(*args, n_threads=self.n_threads)
+            agree = feature_agreement(*args, n_threads=self.n_threads)
+            out.append(Level(lv, obj, *steps[lv], agreement=agree))
         return out
 
     def label_levels(self, q: QueryLabels, camera: PinholeCamera) -> list[Level]:
@@ -236,16 +238,10 @@ class Localizer:
                     f"the {lv} label map is {tuple(labels2d.shape)}, expected "
                     f"{(level_cam.height, level_cam.width)} for this camera"
                 )
-            obj = label_objective(
-                self.splats,
-                self.channels[lv],
-                labels2d,
-                level_cam,
-                cfg.min_alpha,
-                n_threads=self.n_threads,
-                smoothing=cfg.label_smoothing,
-            )
-            out.append(Level(lv, obj, *steps[lv]))
+            args = (self.splats, self.channels[lv], labels2d, level_cam, cfg.min_alpha)
+            obj = label_objective(*args, n_threads=self.n_threads, smoothing=cfg.label_smoothing)
+            agree = label_agreement(*args, n_threads=self.n_threads)
+            out.append(Level(lv, obj, *steps[lv], agreement=agree))
         return out
 
     def localize(self, i: int, starts: list[np.ndarray], on_step=None) -> tuple[RefineResult, dict]:
@@ -301,22 +297,75 @@ class Localizer:
             "initial_loss": best.initial_loss,
             "final_loss": best.final_loss,
             "levels": best.levels,
+            "confidence": best.confidence,
+            "probe": best.probe.as_dict() if best.probe is not None else None,
         }
         return best, info
 
 
-def _refine_starts(localizer: Localizer, levels: list[Level], starts, on_step=None):
-    return [
-        refine_pose(
+def _refine_starts(
+    localizer: Localizer, levels: list[Level], starts: list[np.ndarray], on_step=None
+) -> list[RefineResult]:
+    """Refine every start through ``levels``; with ``cfg.search``, search around the starts
+    first and refine only the best candidates (a single result)."""
+    cfg = localizer.cfg
+
+    def refine(w2c: np.ndarray, run: list[Level], probe: bool) -> RefineResult:
+        return refine_pose(
             w2c,
-            levels,
+            run,
             localizer.distance,
             localizer.bounds,
-            localizer.cfg.patience,
+            cfg.patience,
             on_step,
-            localizer.cfg.optimizer,
+            cfg.optimizer,
+            probe,
+            cfg.min_confidence if probe else 0.0,
         )
-        for w2c in starts
+
+    if not cfg.search or not levels:
+        return [refine(w2c, levels, cfg.probe) for w2c in starts]
+    t0 = time.perf_counter()
+    # Candidates are ranked by the first level's agreement where it has one: its objective
+    # is a mean over the pixels the render covers, which a pose that sees a sliver of the
+    # scene can make small; the agreement counts an uncovered pixel as unexplained.
+    first = levels[0]
+    rank = first.objective if first.agreement is None else lambda w2c: -first.agreement(w2c)
+    kept, found = search(
+        rank,
+        starts,
+        localizer.distance,
+        localizer.views.w2c,
+        cfg.search_angles,
+        cfg.search_keep,
+        cfg.search_rounds,
+    )
+    searched = {
+        "level": f"search ({levels[0].name})",
+        "steps": found["evaluated"],
+        "ms_per_step": 1000 * (time.perf_counter() - t0) / found["evaluated"],
+        "first_loss": found["start_score"],  # at the (first) start
+        "best_loss": found["best_score"],
+        "status": "ok",
+    }
+    if len(levels) == 1:
+        results = [refine(w2c, levels, cfg.probe) for w2c in kept]
+        for r in results:
+            r.levels.insert(0, searched)
+        return results
+    # The kept candidates race through the first level; the winner goes on alone.
+    lead = pick_best([refine(w2c, levels[:1], False) for w2c in kept])
+    rest = refine(lead.w2c, levels[1:], cfg.probe)
+    return [
+        RefineResult(
+            rest.w2c,
+            rest.status,
+            found["start_score"],
+            rest.final_loss,
+            [searched, *lead.levels, *rest.levels],
+            rest.probe,
+            rest.confidence,
+        )
     ]
 
 

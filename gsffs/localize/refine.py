@@ -20,6 +20,20 @@ Robustness: a NaN loss or a camera leaving the scene's bounds ends the level ("d
 and so does a loss that has not improved on its best for ``patience`` evaluations
 ("stalled"); the best pose seen is kept and returned with a per-query status. A start that
 lies outside the bounds grows them around itself (it is refined, not stopped where it is).
+
+Did it converge? A loss that falls little says nothing by itself (a start already at the
+optimum does not fall either), so the last level's objective is probed around the estimate
+(:func:`probe_minimum`): one step of ``PROBE_STEP`` units (1.15 deg, 2 % of the scene
+distance) both ways along each of the six twist axes, forward renders only. If a probe is
+lower than the estimate, the refinement stopped on a slope ("not_converged: not a minimum");
+if along some axis the loss rises by less than ``FLAT_RISE`` of itself, the objective does
+not determine the pose there ("not_converged: flat"), e.g. label maps that do not change
+over the object. A last level that stalled is probed too: stalling at a determined minimum
+is convergence ("ok"). The result's ``confidence`` is the last level's agreement at the
+estimate (the share of the query's label pixels the render repeats, or the feature cosine
+averaged over the query with 0 where nothing is rendered); below ``min_confidence`` the
+status is "not_converged: low confidence": a probe alone passes a pose that sees a sliver
+of the scene whose few pixels agree (a local minimum of a mean over covered pixels).
 """
 
 from __future__ import annotations
@@ -49,15 +63,67 @@ class Level:
     objective: Objective
     steps: int  # Adam: steps; L-BFGS: iterations (at most 1.25x as many evaluations)
     lr: float
+    # agreement(w2c) -> [0, 1]: how well the render at w2c explains the query (an inlier
+    # ratio); the last level's, at the estimate, is the result's confidence
+    agreement: Callable[[torch.Tensor], float] | None = None
+
+
+@dataclass
+class Probe:
+    """The last level's loss around the estimate (:func:`probe_minimum`)."""
+
+    loss: float  # at the estimate
+    # per twist axis (rho x, y, z, theta x, y, z): the lower of the two probes' losses minus
+    # the estimate's, relative to |loss|
+    rises: list[float]
+    evaluations: int
+
+    @property
+    def minimum(self) -> bool:
+        """No probe lower than the estimate (beyond float32 noise)."""
+        return min(self.rises) > -MIN_TOLERANCE
+
+    @property
+    def sharpness(self) -> float:
+        """The rise along the least determined axis (relative to the loss)."""
+        return min(self.rises)
+
+    def status(self) -> str:
+        if not self.minimum:
+            return "not_converged: not a minimum"
+        if self.sharpness < FLAT_RISE:
+            return "not_converged: flat"
+        return "ok"
+
+    def as_dict(self) -> dict:
+        return {
+            "loss": self.loss,
+            "rises": self.rises,
+            "sharpness": self.sharpness,
+            "minimum": self.minimum,
+            "evaluations": self.evaluations,
+        }
+
+
+# probe step in twist units (STEP_UNIT): 0.02 rad = 1.15 deg, 2 % of the scene distance
+PROBE_STEP = 2.0
+# a probe lower than the estimate by more than this (relative) means: not a minimum
+MIN_TOLERANCE = 1e-4
+# an axis along which the loss rises by less than this (relative) is undetermined
+FLAT_RISE = 1e-3
 
 
 @dataclass
 class RefineResult:
     w2c: np.ndarray  # best pose seen, world-to-camera
-    status: str  # "ok", "stalled", "diverged: ..." (of the last level run)
+    # "ok", "diverged: ...", "stalled" (of the last level run; "stalled" only where the probe
+    # was off), "not_converged: ..." (the probe)
+    status: str
     initial_loss: float
     final_loss: float
     levels: list[dict] = field(default_factory=list)  # per level: steps, ms_per_step, losses
+    probe: Probe | None = None
+    confidence: float | None = None  # the last level's agreement at w2c
 
 
 class PoseParameter(nn.Module):
@@ -205,11 +271,16 @@ def refine_pose(
     patience: int = 40,
     on_step: Callable[[str, int, float], None] | None = None,
     optimizer: str = "adam",
+    probe: bool = True,
+    min_confidence: float = 0.0,
 ) -> RefineResult:
     """Refine ``w2c_init`` level by level with ``optimizer`` ("adam" or "lbfgs").
 
     ``on_step(level name, evaluation, loss)`` is called after every objective evaluation
-    (progress display). See the module docstring for the parametrisation and the statuses.
+    (progress display). ``probe``: test the estimate with :func:`probe_minimum` (a last
+    level that ended "ok" may become "not_converged: ..."), and so does a result whose
+    confidence (the last level's agreement) is below ``min_confidence``. See the module
+    docstring for the parametrisation and the statuses.
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
@@ -250,7 +321,41 @@ def refine_pose(
         # The next level starts from the best pose of this one (the level's objective chose it).
         base = best_pose.clone()
     final = records[-1]["best_loss"] if records else math.nan
-    return RefineResult(best_pose.double().numpy(), status, initial_loss, final, records)
+    probed = None
+    # A level that stalled (no better loss for ``patience`` evaluations) may have stalled at
+    # the minimum, which is convergence: the probe decides for both.
+    if probe and levels and status in ("ok", "stalled"):
+        probed = probe_minimum(levels[-1].objective, best_pose, scale)
+        status = probed.status()
+    agreement = levels[-1].agreement if levels else None
+    confidence = agreement(best_pose) if agreement is not None else None
+    if status == "ok" and confidence is not None and confidence < min_confidence:
+        status = "not_converged: low confidence"
+    return RefineResult(
+        best_pose.double().numpy(), status, initial_loss, final, records, probed, confidence
+    )
+
+
+def probe_minimum(
+    objective: Objective, w2c: torch.Tensor, scale: torch.Tensor, step: float = PROBE_STEP
+) -> Probe:
+    """``objective`` at ``w2c`` and at ``step`` twist units both ways along each axis
+    (``scale``: twist units to rho / theta, as in :func:`refine_pose`); 13 forward
+    evaluations."""
+    base = torch.as_tensor(w2c, dtype=torch.float32)
+    with torch.no_grad():
+        loss = float(objective(base))
+        rises = []
+        for axis in range(6):
+            lower = math.inf
+            for sign in (1.0, -1.0):
+                xi = torch.zeros(6)
+                xi[axis] = sign * step
+                value = float(objective(left_update(xi, base, scale)))
+                if math.isfinite(value):  # e.g. a probe that sees no valid pixel
+                    lower = min(lower, value)
+            rises.append((lower - loss) / max(abs(loss), 1e-12))
+    return Probe(loss, rises, 13)
 
 
 def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:

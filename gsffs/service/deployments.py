@@ -370,6 +370,8 @@ class Ingress:
                     "status": info["status"],
                     "loss": info["final_loss"],
                     "initial_loss": info["initial_loss"],
+                    "confidence": info.get("confidence"),
+                    "probe": info.get("probe"),
                     "starts": info["starts"],
                     "retrieved_views": info.get("retrieved_views"),
                     "levels": info["levels"],

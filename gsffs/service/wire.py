@@ -22,8 +22,10 @@ hloc convention (the quaternion w first, OpenCV axes), as pose files.
 
 The answer (200)::
 
-    {"scene": id, "name": .., "pose": [qw, qx, qy, qz, tx, ty, tz], "status": "ok",
+    {"scene": id, "name": .., "pose": [qw, qx, qy, qz, tx, ty, tz], "status": "ok" |
+     "not_converged: ..." | "stalled" | "diverged: ...",
      "loss": final, "initial_loss": .., "starts": n, "levels": [..],
+     "confidence": label agreement in [0, 1], "probe": {..} | null (refine.Probe.as_dict),
      "retrieved_views": [mapping view indices that seeded it] | null (the request's starts),
      "timing": {"refine_s": .., "replica_s": .., "server_s": .., "attempts": 1}}
 
