@@ -6,14 +6,16 @@ Runs the ``gsffs localize`` refinement (Localizer, cpu profile) on a trained run
 per mode and perturbation, the median rotation / relative translation error after refinement
 and the share of queries that end within 2 deg / 2 % of the scene distance (and within
 5 deg / 5 %). The perturbations are seeded per query, so every mode sees the same starts.
-``--search off on`` runs each row without and with the search before the refinement
-(``LocalizeConfig.search``). Per row also: how many queries report "ok", how many of those
-ended farther than 5 deg / 5 % (a wrong "ok"), and the confidences of the queries that
-converged and of those that did not. Writes JSON + a markdown table.
+``--search off fallback`` runs each row without the search and with it where the
+refinement did not end "ok" (``LocalizeConfig.search``; "always": before every refinement).
+Per row also: how many queries report "ok", how many of those ended farther than 5 deg / 5 %
+(a wrong "ok"), and the confidences of the queries that converged and of those that did
+not. Writes JSON + a markdown table.
 
     python benchmarks/convergence_basin.py --run RUN [--data PATH] [--downscale 8]
         [--modes feature privacy] [--degrees 5 10 20] [--shift-per-degree 0.01]
-        [--search off on] [--threads 2] [--json benchmarks/results/convergence_basin_fox.json]
+        [--search off fallback always] [--threads 2]
+        [--json benchmarks/results/convergence_basin_fox.json]
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> dict:
     rows = []
     for mode in args.modes:
         for search in args.search:
-            cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search=search == "on")
+            cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search=search)
             loc = Localizer(model, scene, mode, cfg, n_threads=args.threads)
             for deg in args.degrees:
                 rows.append(_row(loc, scene, queries, mode, search, deg, args.shift_per_degree))
@@ -145,7 +147,9 @@ def main() -> None:
     add_trained_run_arguments(ap)
     ap.add_argument("--modes", nargs="+", default=["feature", "privacy"])
     ap.add_argument("--degrees", nargs="+", type=float, default=[5.0, 10.0, 20.0])
-    ap.add_argument("--search", nargs="+", choices=["off", "on"], default=["off", "on"])
+    ap.add_argument(
+        "--search", nargs="+", choices=["off", "fallback", "always"], default=["off", "fallback"]
+    )
     ap.add_argument(
         "--shift-per-degree",
         type=float,

@@ -18,7 +18,7 @@ Writes JSON + markdown (default benchmarks/results/localization_<scene>.{json,md
 method's pose file into --out.
 
     python benchmarks/localization.py --data PATH [--downscale 8] [--run RUN_DIR] [--json OUT]
-        [--threads N] [--workers N] [--out DIR] [--quick]
+        [--threads N] [--workers N] [--out DIR] [--quick] [--localize-set KEY=VALUE]
 """
 
 from __future__ import annotations
@@ -152,6 +152,7 @@ def structure_map_bytes(smap) -> int:
 
 def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.atomic import write_json_atomic, write_text_atomic
+    from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.data import load_scene
     from gsffs.errors import InputError
     from gsffs.geometry import write_poses
@@ -182,7 +183,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     queries = scene.split("query")
     if not queries or not scene.split("mapping"):
         raise InputError("the benchmark needs a mapping and a query split", args.data)
-    cfg = LOCALIZE_PROFILES["cpu"]
+    cfg = apply_overrides(LOCALIZE_PROFILES["cpu"], parse_set_args(args.localize_set))
     truth = {scene.names[i]: scene.w2c[i] for i in queries}
     metric = bool(scene.source.get("metric", False))
     distance = scene.scale_facts()["median_camera_distance"]
@@ -259,7 +260,12 @@ def benchmark(args: argparse.Namespace) -> dict:
         write_json_atomic(out / f"{stem}.json", {"mode": mode, "queries": recs})
         secs = sum(r["seconds"] for r in recs) / n
         statuses = [r["status"] for r in recs]
-        extra = {"model": str(model_path), "num_ok": statuses.count("ok")}
+        extra = {
+            "model": str(model_path),
+            "num_ok": statuses.count("ok"),
+            "status": {r["name"]: r["status"] for r in recs},
+            "confidence": {r["name"]: r.get("confidence") for r in recs},
+        }
         # Objective evaluations (renders with backward) per query and their cost, per level.
         per_level: dict[str, list] = {}
         for r in recs:
@@ -348,7 +354,11 @@ def benchmark(args: argparse.Namespace) -> dict:
         "mapping images once, then the queries; GSFFs: refinement only; "
         f"structure: SIFT, matching, PnP at {scam.width}x{scam.height}, "
         f"{'retrieval given' if pairs is not None else 'with thumbnail retrieval'}; its map took "
-        f"{build_s:.1f} s to build); wall s / query: the whole call over the queries."
+        f"{build_s:.1f} s to build); wall s / query: the whole call over the queries. "
+        f"Localization settings changed: {', '.join(args.localize_set) or 'none'}; "
+        "ok: queries whose status is ok (the others: not_converged / stalled / diverged, "
+        "per query with the confidence in the JSON).\n\n"
+        f"Command: `python benchmarks/localization.py {' '.join(sys.argv[1:])}`"
     )
     report = {
         "data": args.data,
@@ -363,6 +373,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         "training": training,
         "localize_profile": "cpu",
         "localize_config": dataclasses.asdict(cfg),
+        "command": ["python", "benchmarks/localization.py", *sys.argv[1:]],
         "quick": args.quick,
         "threads": threads,
         "workers": args.workers,
@@ -404,7 +415,21 @@ def main() -> int:
         default=None,
         help="working resolution of the structure baseline (default: the model's)",
     )
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="training config override",
+    )
+    ap.add_argument(
+        "--localize-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="localization config override (of the cpu profile), e.g. search=true",
+    )
     ap.add_argument("--quick", action="store_true", help="a tiny training run, for a smoke test")
     ap.add_argument("--_train", default=None, metavar="RUN", help=argparse.SUPPRESS)
     args = ap.parse_args()

@@ -93,14 +93,14 @@ def test_the_search_converges_from_30_degrees(trained, mode, at_least):
     trials; with the search (cfg.search) 6 (feature) and 5 (privacy) of six did. A trial
     that ends farther off says so."""
     scene, model, private = trained
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search=True)
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search="always")
     localizer = Localizer(model if mode == "feature" else private, scene, mode, cfg, n_threads=1)
     trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
     near = [_near(t, scene, 2.0, 0.02) for t in trials]
     assert sum(near) >= at_least, [(t["r_after"], t["info"]["status"]) for t in trials]
     for t in trials:
         assert _near(t, scene, 5.0, 0.05) or t["info"]["status"] != "ok", t["info"]
-        assert t["info"]["levels"][0]["level"] == "search (coarse)"
+        assert t["info"]["levels"][0]["level"] == "search (fine)"
         assert 0.0 <= t["info"]["confidence"] <= 1.0
 
 
@@ -111,9 +111,8 @@ def test_a_refinement_that_did_not_converge_says_so(trained, mode):
     probe or the confidence catches it), one that converged does, with a higher confidence
     than any that did not."""
     scene, model, private = trained
-    localizer = Localizer(
-        model if mode == "feature" else private, scene, mode, LOCALIZE_PROFILES["cpu"], 1
-    )
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search="off")
+    localizer = Localizer(model if mode == "feature" else private, scene, mode, cfg, 1)
     trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
     trials += perturbed_trials(localizer, scene)  # 5 deg / 8 %
     far = [t for t in trials if not _near(t, scene, 5.0, 0.05)]

@@ -15,6 +15,7 @@ from gsffs.configs import Profiles
 
 MODES = ("feature", "privacy", "photometric")
 RETRIEVALS = ("auto", "encoder", "thumbnail", "labels")
+SEARCHES = ("off", "fallback", "always")
 
 
 @dataclass
@@ -45,22 +46,36 @@ class LocalizeConfig:
     # low confidence". A floor, not a calibration: the share reachable at the true pose is
     # lower where the query shows what the scene does not hold (a background).
     min_confidence: float = 0.2
-    # Search before refining (localize.search): each start and its look / orbit / roll / dolly
-    # neighbours at these angles, and poses between it and the nearest mapping cameras, scored
-    # by the first level's agreement, then a pattern search of up to ``search_rounds`` rounds
-    # from half the smallest angle down to 2 deg; the best ``search_keep`` are refined at the
-    # first level and the best of those goes on to the next levels. Off: every start is
-    # refined (the paper).
-    search: bool = False
+    # Search (localize.search): each start and its look / orbit / roll / dolly neighbours at
+    # ``search_angles``, and poses between it and the nearest mapping cameras, ranked by the
+    # agreement of level ``search_level``, then a pattern search of up to ``search_rounds``
+    # rounds from half the smallest angle down to 2 deg; the best ``search_keep`` race
+    # through the first level and the best goes on to the next. "off": every start is
+    # refined (the paper); "always": the search before refining; "fallback": the search
+    # only for a query whose refinement from its starts did not end "ok".
+    search: str = "off"
     search_angles: tuple[float, ...] = (15.0, 30.0)
     search_keep: int = 2
     search_rounds: int = 8
+    # the level whose agreement ranks the candidates (its forward renders are the search's
+    # cost): the fine one. On dino_sparse_ring the coarse agreement was higher at the
+    # retrieved start than at the true pose for half the queries, the fine one never.
+    search_level: str = "fine"
 
 
 LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")
-LOCALIZE_PROFILES.register("cpu", "L-BFGS, 20 coarse + 30 fine iterations (a 2-core CPU)")(
+LOCALIZE_PROFILES.register(
+    "cpu", "L-BFGS, 20 coarse + 30 fine iterations, the search where that fails (a 2-core CPU)"
+)(
     lambda: LocalizeConfig(
-        20, 30, 1.0, 1.0, photometric_steps=40, photometric_lr=1.0, optimizer="lbfgs"
+        20,
+        30,
+        1.0,
+        1.0,
+        photometric_steps=40,
+        photometric_lr=1.0,
+        optimizer="lbfgs",
+        search="fallback",
     )
 )
 LOCALIZE_PROFILES.register("7scenes", "the paper's Adam schedule for 7-Scenes")(LocalizeConfig)

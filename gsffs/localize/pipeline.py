@@ -19,7 +19,7 @@ from gsffs.data import Scene
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.geometry.conventions import camera_center
-from gsffs.localize.config import MODES, RETRIEVALS, LocalizeConfig
+from gsffs.localize.config import MODES, RETRIEVALS, SEARCHES, LocalizeConfig
 from gsffs.localize.objectives import (
     feature_agreement,
     feature_objective,
@@ -60,6 +60,8 @@ class Localizer:
             raise InputError(f"mode must be one of {MODES}, got {mode!r}")
         if cfg.optimizer not in OPTIMIZERS:
             raise InputError(f"optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
+        if cfg.search not in SEARCHES:
+            raise InputError(f"search must be one of {SEARCHES}, got {cfg.search!r}")
         if isinstance(model, PrivateScene) and mode != "privacy":
             raise InputError(
                 f"a private scene holds geometry and labels only: --mode {mode} needs the "
@@ -306,8 +308,10 @@ class Localizer:
 def _refine_starts(
     localizer: Localizer, levels: list[Level], starts: list[np.ndarray], on_step=None
 ) -> list[RefineResult]:
-    """Refine every start through ``levels``; with ``cfg.search``, search around the starts
-    first and refine only the best candidates (a single result)."""
+    """Refine every start through ``levels`` (``cfg.search`` "off"); "always": search around
+    the starts first and refine the best candidates (one result); "fallback": refine the
+    starts, and only if the best of them is not "ok", search too and keep the better one
+    (:func:`_better`)."""
     cfg = localizer.cfg
 
     def refine(w2c: np.ndarray, run: list[Level], probe: bool) -> RefineResult:
@@ -323,14 +327,33 @@ def _refine_starts(
             cfg.min_confidence if probe else 0.0,
         )
 
-    if not cfg.search or not levels:
+    if cfg.search == "off" or not levels:
         return [refine(w2c, levels, cfg.probe) for w2c in starts]
+    plain = None
+    if cfg.search == "fallback":
+        results = [refine(w2c, levels, cfg.probe) for w2c in starts]
+        plain = pick_best(results)
+        if plain.status == "ok":
+            return results
+    searched = _searched(localizer, levels, starts, refine)
+    if plain is None:
+        return [searched]
+    if _better(searched, plain):
+        return [searched]
+    plain.levels.insert(0, searched.levels[0])  # the search ran: its record and time
+    return [plain]
+
+
+def _searched(localizer: Localizer, levels: list[Level], starts, refine) -> RefineResult:
+    """The search (localize.search) around ``starts``, then the kept candidates race through
+    the first level and the winner goes on alone."""
+    cfg = localizer.cfg
     t0 = time.perf_counter()
-    # Candidates are ranked by the first level's agreement where it has one: its objective
-    # is a mean over the pixels the render covers, which a pose that sees a sliver of the
-    # scene can make small; the agreement counts an uncovered pixel as unexplained.
-    first = levels[0]
-    rank = first.objective if first.agreement is None else lambda w2c: -first.agreement(w2c)
+    # Candidates are ranked by a level's agreement where it has one: the objective is a mean
+    # over the pixels the render covers, which a pose that sees a sliver of the scene can
+    # make small; the agreement counts an uncovered pixel as unexplained.
+    by = next((lv for lv in levels if lv.name == cfg.search_level), levels[-1])
+    rank = by.objective if by.agreement is None else lambda w2c: -by.agreement(w2c)
     kept, found = search(
         rank,
         starts,
@@ -341,7 +364,7 @@ def _refine_starts(
         cfg.search_rounds,
     )
     searched = {
-        "level": f"search ({levels[0].name})",
+        "level": f"search ({by.name})",
         "steps": found["evaluated"],
         "ms_per_step": 1000 * (time.perf_counter() - t0) / found["evaluated"],
         "first_loss": found["start_score"],  # at the (first) start
@@ -349,24 +372,31 @@ def _refine_starts(
         "status": "ok",
     }
     if len(levels) == 1:
-        results = [refine(w2c, levels, cfg.probe) for w2c in kept]
-        for r in results:
-            r.levels.insert(0, searched)
-        return results
-    # The kept candidates race through the first level; the winner goes on alone.
+        best = pick_best([refine(w2c, levels, cfg.probe) for w2c in kept])
+        best.levels.insert(0, searched)
+        return best
     lead = pick_best([refine(w2c, levels[:1], False) for w2c in kept])
     rest = refine(lead.w2c, levels[1:], cfg.probe)
-    return [
-        RefineResult(
-            rest.w2c,
-            rest.status,
-            found["start_score"],
-            rest.final_loss,
-            [searched, *lead.levels, *rest.levels],
-            rest.probe,
-            rest.confidence,
-        )
-    ]
+    return RefineResult(
+        rest.w2c,
+        rest.status,
+        found["start_score"],
+        rest.final_loss,
+        [searched, *lead.levels, *rest.levels],
+        rest.probe,
+        rest.confidence,
+    )
+
+
+def _better(a: RefineResult, b: RefineResult) -> bool:
+    """Whether ``a`` is the better estimate: "ok" beats any other status; between equals,
+    the higher confidence (coverage counted), else the lower final loss. Not the loss
+    first: a mean over the covered pixels can be lower at a pose that sees less."""
+    if (a.status == "ok") != (b.status == "ok"):
+        return a.status == "ok"
+    if a.confidence is not None and b.confidence is not None:
+        return a.confidence > b.confidence
+    return a.final_loss < b.final_loss
 
 
 def initial_poses(
