@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -62,6 +63,15 @@ def run(args: argparse.Namespace) -> dict:
             loc = Localizer(model, scene, mode, cfg, n_threads=args.threads)
             for deg in args.degrees:
                 rows.append(_row(loc, scene, queries, mode, search, deg, args.shift_per_degree))
+    return {
+        "data": str(args.data),
+        "downscale": args.downscale,
+        "run": str(args.run),
+        "threads": args.threads,
+        "queries": len(queries),
+        "command": ["python", "benchmarks/convergence_basin.py", *sys.argv[1:]],
+        "rows": rows,
+    }
 
 
 def _row(loc, scene, queries, mode: str, search: str, deg: float, per_degree: float) -> dict:
@@ -117,7 +127,12 @@ def markdown(report: dict) -> str:
     lines = [
         f"Convergence basin: {report['data']} at 1/{report['downscale']:g}, "
         f"{report['queries']} queries, localization profile cpu, {report['threads']} thread(s); "
-        "starts = true pose rotated about a random axis and moved in a random direction.",
+        "starts = true pose rotated about a random axis and moved in a random direction. "
+        "search: off (refinement from the start only), fallback (the search where that did "
+        "not end ok; the cpu profile's), always. ok: queries whose status is ok; in brackets "
+        "those of them that ended farther than 5 deg / 5 %.",
+        "",
+        f"Command: `{' '.join(report.get('command', []))}`",
         "",
         "| mode | search | start (deg / % of scene dist) | median R after (deg) "
         "| median t after (%) | within 2 deg / 2 % | within 5 deg / 5 % "

@@ -7,7 +7,7 @@ import math
 import torch
 
 from gsffs.geometry.camera import PinholeCamera
-from gsffs.localize.objectives import label_objective
+from gsffs.localize.objectives import feature_agreement, label_agreement, label_objective
 from gsffs.render import rasterize
 
 
@@ -43,3 +43,29 @@ def test_label_objective_is_the_smoothed_cross_entropy():
     one[:] = 2
     got = label_objective(geometry, one_hot, one, camera, smoothing=0.5)(w2c)
     assert abs(float(got) - worst) < 1e-5
+
+
+def test_agreement_counts_uncovered_pixels_as_unexplained():
+    """The confidence is a share of the query's pixels: the render's argmax must repeat the
+    label where alpha > 0.5, and a pixel the render does not cover counts against it, so
+    seeing less of the scene cannot raise it."""
+    geometry, one_hot, camera = _two_label_scene()
+    w2c = torch.eye(4)
+    labels2d = torch.zeros(12, 16, dtype=torch.int64)
+    labels2d[:, 8:] = 1
+    out = rasterize(*geometry, one_hot, w2c, camera)
+    hit = (out.render.argmax(-1) == labels2d) & (out.alpha > 0.5)
+    agree = label_agreement(geometry, one_hot, labels2d, camera)
+    assert abs(agree(w2c) - float(hit.float().mean())) < 1e-6
+    assert 0.0 < agree(w2c) < float((out.alpha > 0.5).float().mean()) + 1e-6
+    away = torch.eye(4)
+    away[:3, 3] = torch.tensor([0.0, 0.0, -10.0])  # the Gaussians behind the camera
+    assert agree(away) == 0.0
+    mask = torch.zeros(12, 16, dtype=torch.bool)
+    mask[:, :8] = True  # the user's mask: only the left half counts
+    left = label_agreement(geometry, one_hot, labels2d, camera, mask=mask)(w2c)
+    assert abs(left - float(hit[:, :8].float().mean())) < 1e-6
+    # features: the cosine, 0 where uncovered; a query equal to the render's directions
+    f3d = torch.nn.functional.normalize(out.render, dim=-1)
+    cos = feature_agreement(geometry, one_hot, f3d.permute(2, 0, 1), camera)(w2c)
+    assert abs(cos - float((out.alpha > 0.5).float().mean())) < 1e-5

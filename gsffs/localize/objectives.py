@@ -113,6 +113,29 @@ def label_objective(
     return objective
 
 
+def _agreement(
+    splats: Splats,
+    channels: torch.Tensor,
+    camera: PinholeCamera,
+    min_alpha: float,
+    mask: torch.Tensor | None,
+    n_threads: int | None,
+    score: Callable[[torch.Tensor], torch.Tensor],
+) -> Callable[[torch.Tensor], float]:
+    """``agreement(w2c)``: ``score`` of the render [H, W, C] per pixel, averaged over the
+    query's pixels (``mask`` aside) with 0 where the render covers no more than
+    ``min_alpha``."""
+
+    def agreement(w2c: torch.Tensor) -> float:
+        with torch.no_grad():
+            out = rasterize(*splats, channels, w2c, camera, n_threads=n_threads)
+        per_pixel = score(out.render)
+        per_pixel = torch.where(_valid(out, min_alpha, mask), per_pixel, 0.0)
+        return float(per_pixel.sum() / (mask.sum() if mask is not None else per_pixel.numel()))
+
+    return agreement
+
+
 def label_agreement(
     splats: Splats,
     one_hot: torch.Tensor,
@@ -129,13 +152,10 @@ def label_agreement(
     (a background the scene has no Gaussians for) bound it below 1 at the true pose."""
     target = labels2d.long()
 
-    def agreement(w2c: torch.Tensor) -> float:
-        with torch.no_grad():
-            out = rasterize(*splats, one_hot, w2c, camera, n_threads=n_threads)
-        hit = (out.render.argmax(-1) == target) & _valid(out, min_alpha, mask)
-        return float(hit.float().sum() / (mask.sum() if mask is not None else hit.numel()))
+    def hits(render: torch.Tensor) -> torch.Tensor:
+        return (render.argmax(-1) == target).float()
 
-    return agreement
+    return _agreement(splats, one_hot, camera, min_alpha, mask, n_threads, hits)
 
 
 def feature_agreement(
@@ -153,11 +173,7 @@ def feature_agreement(
     :func:`label_agreement` does."""
     target = f2d.permute(1, 2, 0).detach()
 
-    def agreement(w2c: torch.Tensor) -> float:
-        with torch.no_grad():
-            out = rasterize(*splats, features, w2c, camera, n_threads=n_threads)
-        cos = (torch.nn.functional.normalize(out.render, dim=-1) * target).sum(-1)
-        cos = torch.where(_valid(out, min_alpha, mask), cos, torch.zeros_like(cos))
-        return float(cos.sum() / (mask.sum() if mask is not None else cos.numel()))
+    def cosine(render: torch.Tensor) -> torch.Tensor:
+        return (torch.nn.functional.normalize(render, dim=-1) * target).sum(-1)
 
-    return agreement
+    return _agreement(splats, features, camera, min_alpha, mask, n_threads, cosine)
