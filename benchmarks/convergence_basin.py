@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> dict:
             for deg in args.degrees:
                 rows.append(_row(loc, scene, queries, mode, search, deg, args.shift_per_degree))
     return {
-        "data": str(args.data),
+        "data": os.path.relpath(args.data, ROOT),  # as the command gives it, not this machine's
         "downscale": args.downscale,
         "run": str(args.run),
         "threads": args.threads,
