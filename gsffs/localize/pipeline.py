@@ -9,6 +9,7 @@ Modes (paper sec. 3.3 and 4; docs/method.md §1):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -375,7 +376,9 @@ def _searched(localizer: Localizer, levels: list[Level], starts, refine) -> Refi
         best = pick_best([refine(w2c, levels, cfg.probe) for w2c in kept])
         best.levels.insert(0, searched)
         return best
-    lead = pick_best([refine(w2c, levels[:1], False) for w2c in kept])
+    # the race needs no confidence: only the winner's last level reports one
+    race = [dataclasses.replace(levels[0], agreement=None)]
+    lead = pick_best([refine(w2c, race, False) for w2c in kept])
     rest = refine(lead.w2c, levels[1:], cfg.probe)
     return RefineResult(
         rest.w2c,
