@@ -101,6 +101,27 @@ def test_numba_matches_reference_gradients_float32():
         assert (a - b).abs().max() <= 1e-4 * scale, (name, (a - b).abs().max(), scale)
 
 
+@pytest.mark.parametrize("depth_weight", [0.0, 0.1])
+def test_pose_gradient_on_constant_channels_matches_reference(depth_weight):
+    """Pose refinement renders fixed channels: the kernel then skips dL/dcolour unless the
+    depth (which moves with the pose) has a gradient; the pose gradient must not change."""
+    means, quats, scales, opac, ch = _mixed_scene(seed=7)
+    viewmat = _pose(8, torch.float32)
+    w = torch.randn(CAM.height, CAM.width, ch.shape[1], generator=torch.Generator().manual_seed(9))
+    grads = {}
+    for backend in ("numba", "reference"):
+        xi = torch.zeros(6, requires_grad=True)
+        out = rasterize(
+            means, quats, scales, opac, ch, left_update(xi, viewmat), CAM, backend=backend
+        )
+        loss = (out.render * w).sum() + out.alpha.sum() + depth_weight * out.depth.sum()
+        loss.backward()
+        grads[backend] = xi.grad
+    scale = grads["reference"].abs().max()
+    assert scale > 0
+    assert (grads["numba"] - grads["reference"]).abs().max() <= 1e-4 * scale
+
+
 def _gradcheck_scene():
     """Few large, semi-transparent Gaussians that cover every tile of a small image, so that
     no finite-difference step can change the binning, cross the 1/255 cut, the 0.99 clamp or

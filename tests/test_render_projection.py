@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from gsffs.geometry import make_transform, quat_to_matrix, so3_exp
-from gsffs.render.binning import bin_gaussians, tile_grid
+from gsffs.render.binning import bin_gaussians, depth_order, tile_grid
 from gsffs.render.projection import EPS2D, apply_3d_filter, project_gaussians
 
 FX, FY, CX, CY, W, H = 200.0, 180.0, 71.3, 52.9, 160, 120  # principal point off center
@@ -285,3 +285,16 @@ def test_opacity_bounded_binning_drops_only_entries_that_cannot_blend():
         results.append([render.detach(), alpha.detach()] + [x.grad for x in leaves])
     for x, y in zip(*results, strict=True):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+
+def test_depth_order_is_numpys_stable_argsort():
+    """Binning's radix sort of the depths gives numpy's stable order, ties and negatives
+    included."""
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 7, 5000):
+        depths = rng.uniform(0.01, 50.0, n).astype(np.float32)
+        depths[: n // 3] = depths[n // 3 : 2 * (n // 3)]  # ties
+        depths[: min(n, 4)] *= -1.0
+        idx = np.flatnonzero(rng.random(n) > 0.3).astype(np.int64)
+        expected = idx[np.argsort(depths[idx], kind="stable")]
+        assert np.array_equal(depth_order(depths, idx), expected), n

@@ -9,9 +9,10 @@ of the ellipse where the Gaussian's alpha can pass the 1/255 cut. That is exact 
 whose tile holds no pixel that can pass the cut adds nothing) and drops the tiles of faint
 Gaussians and of the box's corners.
 
-The sort is a counting sort in numba (two O(N + M) passes after one O(N log N) argsort of
-the depths): numpy's lexsort on (tile, depth) cost as much as the forward pass at
-30k Gaussians (docs/method.md §5).
+The sort is a counting sort in numba (two O(N + M) passes after a stable sort of the
+depths, itself a radix sort on their float bits): numpy's lexsort on (tile, depth) cost as
+much as the forward pass at 30k Gaussians (docs/method.md §5), and numpy's stable argsort of
+the depths alone was the largest cost of binning a fox view.
 """
 
 from __future__ import annotations
@@ -83,14 +84,51 @@ def _alpha_extents(ca, cb, cc, op, alpha_min):  # pragma: no cover (jit)
     return np.sqrt(t2 * c) + 1.0, np.sqrt(t2 * a) + 1.0
 
 
+RADIX_BITS = 11  # three passes over 32-bit keys
+
+
 @numba.njit(cache=True, nogil=True)
+def depth_order(depths, idx):  # pragma: no cover (jit)
+    """``idx`` sorted by ``depths[idx]`` (float32), stable: ``idx[np.argsort(depths[idx],
+    kind="stable")]`` for non-NaN depths, as an LSD radix sort on the float bits (mapped to
+    unsigned integers in the floats' order: negatives bit-flipped, positives sign-set; -0 and
+    +0 therefore order -0 first)."""
+    n = idx.shape[0]
+    bits = depths.view(np.uint32)
+    keys = np.empty(n, np.uint32)
+    for i in range(n):
+        b = bits[idx[i]]
+        keys[i] = ~b if b >> np.uint32(31) else b | np.uint32(0x80000000)
+    order = idx.copy()
+    keys_out = np.empty(n, np.uint32)
+    order_out = np.empty_like(order)
+    n_bins = 1 << RADIX_BITS
+    mask = np.uint32(n_bins - 1)
+    for shift in range(0, 32, RADIX_BITS):
+        sh = np.uint32(shift)
+        pos = np.zeros(n_bins + 1, np.int64)
+        for i in range(n):
+            pos[((keys[i] >> sh) & mask) + 1] += 1
+        for d in range(n_bins):
+            pos[d + 1] += pos[d]
+        for i in range(n):
+            d = (keys[i] >> sh) & mask
+            keys_out[pos[d]] = keys[i]
+            order_out[pos[d]] = order[i]
+            pos[d] += 1
+        keys, keys_out = keys_out, keys
+        order, order_out = order_out, order
+    return order
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _tile_rects(
     means2d, radii, order, tile_size, tiles_x, tiles_y, conics, opacities, alpha_min
 ):  # pragma: no cover (jit)
     n = order.shape[0]
     tight = conics.shape[0] > 0
     rect = np.empty((n, 4), dtype=np.int32)  # x0, x1, y0, y1 (half-open)
-    for k in range(n):
+    for k in numba.prange(n):
         g = order[k]
         r = np.float64(radii[g])
         mx = np.float64(means2d[g, 0])
@@ -173,8 +211,8 @@ def bin_gaussians(
     if vis.size == 0:
         empty = torch.zeros(n_tiles + 1, dtype=torch.int64), torch.zeros(0, dtype=torch.int32)
         return TileBins(*empty, int(width), int(height), int(tile_size))
-    depth_np = depths.detach().cpu().numpy()
-    order = vis[np.argsort(depth_np[vis], kind="stable")].astype(np.int64)
+    depth_np = np.ascontiguousarray(depths.detach().cpu().numpy(), dtype=np.float32)
+    order = depth_order(depth_np, vis.astype(np.int64))
     means_np = np.ascontiguousarray(means2d.detach().cpu().numpy())
     if conics is not None and opacities is not None:
         conics_np = np.ascontiguousarray(conics.detach().cpu().numpy())

@@ -107,6 +107,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         bins,
         n_threads,
         stats,
+        grad_columns,
     ):
         arrays = _prepare(means2d, conics, opacities, colors, background, bins)
         with kernel_threads(n_threads):
@@ -118,6 +119,7 @@ class _RasterizeToPixels(torch.autograd.Function):
         ctx.geometry = (bins.width, bins.height, bins.tile_size, n_threads)
         ctx.stats = stats
         ctx.has_background = background is not None
+        ctx.grad_columns = grad_columns
         render_t = torch.from_numpy(render)
         # The backward reads the render itself (the colour behind each entry is the pixel's
         # total minus what is in front); saved as a tensor so an in-place edit of the output
@@ -140,11 +142,18 @@ class _RasterizeToPixels(torch.autograd.Function):
             v_alpha = torch.zeros((height, width), dtype=t_final_t.dtype)
         v_render_np = as_numpy(v_render.to(t_final_t.dtype))
         v_alpha_np = as_numpy(v_alpha.to(t_final_t.dtype))
-        grads = np.zeros((n, K.N_GRAD_FIXED + n_ch), dtype)
+        # dL/dcolour costs one of the backward's two channel products: skipped where no
+        # column that may need it has an upstream gradient (pose refinement on fixed channels).
+        cols = ctx.grad_columns
+        channel_grads = ctx.needs_input_grad[3] and (
+            cols is None or bool(np.any(v_render_np[..., cols] != 0))
+        )
+        n_cols = K.N_GRAD_FIXED + (n_ch if channel_grads else 0)
+        grads = np.zeros((n, n_cols), dtype)
         tile_pairs = np.zeros(offs.shape[0] - 1, np.int64)
         with kernel_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                entry_grads, written = entry_buffers(len(ids), K.N_GRAD_FIXED + n_ch, dtype)
+                entry_grads, written = entry_buffers(len(ids), n_cols, dtype)
                 K.backward_kernel(
                     means2d,
                     conics,
@@ -161,6 +170,7 @@ class _RasterizeToPixels(torch.autograd.Function):
                     last_t.numpy(),
                     v_render_np,
                     v_alpha_np,
+                    channel_grads,
                     entry_grads,
                     written,
                     tile_pairs,
@@ -176,8 +186,9 @@ class _RasterizeToPixels(torch.autograd.Function):
             g[:, 0:2],
             g[:, 2:5],
             g[:, 5],
-            g[:, K.N_GRAD_FIXED :],
+            g[:, K.N_GRAD_FIXED :] if channel_grads else None,
             v_bg,
+            None,
             None,
             None,
             None,
@@ -193,6 +204,7 @@ def rasterize_to_pixels(
     background: Tensor | None = None,
     n_threads: int | None = None,
     stats: dict | None = None,
+    grad_columns: np.ndarray | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Blend [N, C] ``colors`` into an [H, W, C] map with the numba CPU kernels.
 
@@ -206,7 +218,10 @@ def rasterize_to_pixels(
     ``n_threads`` sets numba's thread count for this call (forward and backward),
     restored afterwards; ``None`` keeps the current one. ``stats``, when a dict, receives
     ``"pairs"`` (pairs evaluated in forward) and, after backward, ``"pairs_backward"``;
-    see the module docstring.
+    see the module docstring. ``grad_columns`` (bool [C]): the columns of ``colors`` whose
+    gradient a caller may read; where none of them has an upstream gradient, the colours'
+    gradient is not computed (returned as None, i.e. zero), so a caller must not read the
+    other columns' (``rasterize`` passes its depth column when the channels are constants).
     """
     dtype = colors.dtype
     means2d, conics, opacities = (x.to(dtype) for x in (means2d, conics, opacities))
@@ -221,6 +236,7 @@ def rasterize_to_pixels(
         _int_geometry(bins),
         n_threads,
         stats,
+        grad_columns,
     )
 
 

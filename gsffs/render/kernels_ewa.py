@@ -34,8 +34,6 @@ order (``kernels_common.sum_entries``).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
 
@@ -71,34 +69,6 @@ def _eval_alpha(dx, dy, a, b, c, o, half, alpha_max, alpha_min, zero):
     alpha = min(alpha_max, o * g)
     alpha = alpha if (sigma >= zero) & (alpha >= alpha_min) else zero
     return sigma, g, alpha
-
-
-@njit(inline="always")
-def _row_range(my, ca, cb, cc, op, y0, th):
-    """Conservative rows [r0, r1) of a tile (top row y0, th rows) where alpha can reach 1/255.
-
-    The kernels only use it to skip entries whose range is empty (restricting the pixel
-    loops to the range measured 3x slower: it defeats LLVM's vectorisation there).
-
-    alpha >= 1/255 needs sigma <= t = ln(255 opacity); on the ellipse sigma = t the largest
-    |dy| is sqrt(2 t a / (ac - b^2)). Computed in float64 with a 0.1% opacity slack and a
-    1-pixel margin, so no pixel outside can pass the exact alpha test. Skipped entries still
-    count as tested pairs. Degenerate conics: all rows.
-    """
-    v = 255.0 * 1.001 * float(op)
-    if not v > 1.0:  # also catches NaN
-        return 0, 0
-    a = float(ca)
-    det = a * float(cc) - float(cb) * float(cb)
-    if not (det > 0.0 and a > 0.0):
-        return 0, th
-    ext = math.sqrt(2.0 * math.log(v) * a / det) + 1.0
-    my = float(my) - 0.5 - y0
-    lo = math.floor(my - ext)
-    hi = math.ceil(my + ext) + 1.0
-    if not (lo < th and hi > 0.0):  # also catches NaN
-        return 0, 0
-    return int(max(lo, 0.0)), int(min(hi, float(th)))
 
 
 @njit(parallel=True, fastmath=True, cache=True)
@@ -177,9 +147,6 @@ def forward_kernel(
             op = opacities[gid]
             jj = np.int32(j - start + 1)
             pairs += n_active
-            r0, r1 = _row_range(my, ca, cb, cc, op, y0, th)
-            if r1 <= r0:  # no pixel of this tile can reach alpha 1/255
-                continue
             weight = weights[n_used]
             gids[n_used] = gid
             n_used += 1
@@ -233,6 +200,7 @@ def backward_kernel(
     last_ids,
     v_render,
     v_alpha,
+    channel_grads,
     out_entry_grads,
     out_written,
     out_tile_pairs,
@@ -240,8 +208,9 @@ def backward_kernel(
     """Front-to-back gradients, one tile per ``prange`` iteration.
 
     ``render`` [H, W, C] is the forward's output (background included), ``v_render`` /
-    ``v_alpha`` the upstream gradients. ``out_entry_grads`` [M, 6 + C] receives per
-    intersection entry the gradient of its Gaussian summed over the tile's pixels: columns
+    ``v_alpha`` the upstream gradients. ``out_entry_grads`` [M, 6 + C] (or [M, 6] where
+    ``channel_grads`` is False: no dL/dcolour, e.g. pose refinement on fixed channels) receives
+    per intersection entry the gradient of its Gaussian summed over the tile's pixels: columns
     mean x, mean y, conic a, b, c, opacity, then the C colours. Only the rows of entries that
     reach a pixel with a gradient are written, and flagged in ``out_written`` [M]
     (zero-initialised): the others are left as they are (no zeroing of the big array, and
@@ -305,35 +274,20 @@ def backward_kernel(
         if max_last == 0:
             continue
 
-        # The entries that can reach a pixel of this tile: only their colours enter the
-        # products below.
-        cand = np.empty(max_last, np.int64)
-        n_cand = 0
-        for e in range(max_last):
-            gid = flatten_ids[start + e]
-            r0, r1 = _row_range(
-                means2d[gid, 1], conics[gid, 0], conics[gid, 1], conics[gid, 2],
-                opacities[gid], y0, th,
-            )  # fmt: skip
-            cand[n_cand] = e
-            n_cand += r1 > r0
-        if n_cand == 0:
-            continue
-        cand_ids = np.empty(n_cand, np.int64)
-        for i in range(n_cand):
-            cand_ids[i] = flatten_ids[start + cand[i]]
+        # The entries up to the tile's last blended one (the lists hold no entry that cannot
+        # reach a pixel of its tile: bin_gaussians bounds them by the alpha cut).
+        list_ids = flatten_ids[start : start + max_last]
         d_act = dout[:n_act]
         weights = np.empty((BLOCK, n_act), dtype)  # rows of the block's entries that blend
         used = np.empty(BLOCK, np.int64)
         n_used = 0
         col_dot = np.empty((1, n_act), dtype)
-        for i in range(n_cand):
-            if i % BLOCK == 0:  # colour . dL/drender of the next block of entries
-                n_b = min(BLOCK, n_cand - i)
-                col_dot = np.dot(gather_rows(colors, cand_ids[i : i + n_b], n_b), d_act.T)
-            e = cand[i]
+        for e in range(max_last):
+            if e % BLOCK == 0:  # colour . dL/drender of the next block of entries
+                n_b = min(BLOCK, max_last - e)
+                col_dot = np.dot(gather_rows(colors, list_ids[e : e + n_b], n_b), d_act.T)
             j = start + e
-            gid = cand_ids[i]
+            gid = list_ids[e]
             mx = means2d[gid, 0]
             my = means2d[gid, 1]
             ca = conics[gid, 0]
@@ -341,7 +295,7 @@ def backward_kernel(
             cc = conics[gid, 2]
             op = opacities[gid]
             weight = weights[n_used]
-            cd_e = col_dot[i % BLOCK]
+            cd_e = col_dot[e % BLOCK]
             alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             g_mx = zero
             g_my = zero
@@ -383,6 +337,7 @@ def backward_kernel(
                 out_entry_grads[j, 3] = g_b
                 out_entry_grads[j, 4] = g_c
                 out_entry_grads[j, 5] = g_o
-            if (i + 1) % BLOCK == 0 or i + 1 == n_cand:  # the block's dL/dcolour
-                write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, d_act)
+            if (e + 1) % BLOCK == 0 or e + 1 == max_last:  # the block's dL/dcolour
+                if channel_grads:
+                    write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, d_act)
                 n_used = 0

@@ -172,19 +172,31 @@ def _pixels(
     bins: TileBins,
     background: torch.Tensor | None,
     n_threads: int | None,
+    grad_columns: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int | None]:
     """The single switch between EWA rasterize-to-pixels stages -> (render, alpha, median,
     pairs)."""
     if backend == "numba":
         stats: dict = {}
         render, alpha, median_ids = rasterize_to_pixels(
-            means2d, conics, opacities, colors, bins, background, n_threads=n_threads, stats=stats
-        )
+            means2d, conics, opacities, colors, bins, background,
+            n_threads=n_threads, stats=stats, grad_columns=grad_columns,
+        )  # fmt: skip
         return render, alpha, median_ids, int(stats["pairs"])
     render, alpha, median_ids = rasterize_to_pixels_reference(
         means2d, conics, opacities, colors, bins, background
     )
     return render, alpha, median_ids, None
+
+
+def _grad_columns(channels: torch.Tensor, n_ch: int) -> np.ndarray | None:
+    """The blended columns (channels, then depth) whose gradient can be needed: all, or
+    the depth alone when the channels are constants (pose refinement)."""
+    if channels.requires_grad:
+        return None
+    cols = np.zeros(n_ch + 1, dtype=bool)
+    cols[-1] = True
+    return cols
 
 
 def rasterize(
@@ -325,6 +337,7 @@ def rasterize(
             bins,
             bg,
             n_threads,
+            _grad_columns(channels, n_ch),
         )
     # One split (its backward is one concatenation) instead of a slice and an index (each
     # backward a zero fill and a copy of the whole [H, W, C + 1] map, then their sum).
