@@ -180,3 +180,21 @@ def test_confidence_is_the_last_levels_agreement_at_the_estimate():
     res = refine_pose(init, levels, 1.0, optimizer="lbfgs")
     assert res.confidence == 0.75 and len(seen) == 1
     assert np.allclose(seen[0].numpy(), res.w2c, atol=1e-6)
+
+
+def test_lbfgs_stops_a_level_once_its_steps_are_below_the_tolerance():
+    """The convergence test ends the level early, as "ok", at the same minimum (a bowl that
+    is not quadratic, so that L-BFGS needs more than a few iterations)."""
+    init = perturb_pose(TARGET, deg=10.0, shift=0.05, seed=1)
+    quadratic = bowl()
+
+    def objective(w2c: torch.Tensor) -> torch.Tensor:
+        return torch.sqrt(quadratic(w2c) - 0.99)
+
+    full = refine_pose(init, [Level("x", objective, 60, 1.0)], 1.0, optimizer="lbfgs")
+    level = Level("x", objective, 60, 1.0, step_tolerance=0.1)
+    early = refine_pose(init, [level], 1.0, optimizer="lbfgs")
+    assert full.status == early.status == "ok", (full.status, early.status)
+    assert early.levels[0]["steps"] < full.levels[0]["steps"]
+    assert rotation_error_deg(early.w2c, TARGET) < 0.05
+    assert rotation_error_deg(full.w2c, TARGET) < 0.05

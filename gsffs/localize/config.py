@@ -32,6 +32,13 @@ class LocalizeConfig:
     patience: int = 40
     top_k: int = 1  # retrieved starts; the lowest final loss wins
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
+    # L-BFGS ends a level, converged, once two improving iterations in a row moved the twist
+    # by at most this (units of 0.01 rad / 1 % of the scene distance); 0: every iteration
+    # runs. The fine one also applies to the photometric level. Off in every profile: 0.05
+    # kept fox's medians with 24 % fewer renders but ended dino_sparse_ring's fine levels
+    # after 4 evaluations, short of the minimum (benchmarks/results/step_tolerance.md).
+    coarse_step_tolerance: float = 0.0
+    fine_step_tolerance: float = 0.0
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
     # the CE (objectives.label_objective; 0 = the paper's plain CE); docs/method.md §6.
     label_smoothing: float = 0.5

@@ -195,13 +195,21 @@ class Localizer:
                 cfg.min_alpha,
                 n_threads=self.n_threads,
             )
-            return [Level("rgb", obj, cfg.photometric_steps, cfg.photometric_lr)]
+            return [
+                Level(
+                    "rgb",
+                    obj,
+                    cfg.photometric_steps,
+                    cfg.photometric_lr,
+                    step_tolerance=cfg.fine_step_tolerance,
+                )
+            ]
         if self.mode == "privacy":
             return self.label_levels(query_labels(self.encoders, image), cam)
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
         stride = self.encoders.coarse_stride
-        steps = {"coarse": (cfg.coarse_steps, cfg.coarse_lr), "fine": (cfg.fine_steps, cfg.fine_lr)}
+        steps = _level_schedules(cfg)
         out = []
         for lv in ("coarse", "fine"):
             if lv not in self.channels:
@@ -210,7 +218,7 @@ class Localizer:
             args = (self.splats, self.channels[lv], enc[lv][0], level_cam, cfg.min_alpha)
             obj = feature_objective(*args, n_threads=self.n_threads)
             agree = feature_agreement(*args, n_threads=self.n_threads)
-            out.append(Level(lv, obj, *steps[lv], agreement=agree))
+            out.append(Level(lv, obj, *steps[lv][:2], agree, steps[lv][2]))
         return out
 
     def label_levels(self, q: QueryLabels, camera: PinholeCamera) -> list[Level]:
@@ -224,7 +232,7 @@ class Localizer:
                 f"is {camera.width}x{camera.height}"
             )
         cfg = self.cfg
-        steps = {"coarse": (cfg.coarse_steps, cfg.coarse_lr), "fine": (cfg.fine_steps, cfg.fine_lr)}
+        steps = _level_schedules(cfg)
         out = []
         for lv in ("coarse", "fine"):
             if lv not in self.channels:
@@ -244,7 +252,7 @@ class Localizer:
             args = (self.splats, self.channels[lv], labels2d, level_cam, cfg.min_alpha)
             obj = label_objective(*args, n_threads=self.n_threads, smoothing=cfg.label_smoothing)
             agree = label_agreement(*args, n_threads=self.n_threads)
-            out.append(Level(lv, obj, *steps[lv], agreement=agree))
+            out.append(Level(lv, obj, *steps[lv][:2], agree, steps[lv][2]))
         return out
 
     def localize(self, i: int, starts: list[np.ndarray], on_step=None) -> tuple[RefineResult, dict]:
@@ -304,6 +312,14 @@ class Localizer:
             "probe": best.probe.as_dict() if best.probe is not None else None,
         }
         return best, info
+
+
+def _level_schedules(cfg: LocalizeConfig) -> dict[str, tuple[int, float, float]]:
+    """Per feature / label level: (steps, learning rate, step tolerance)."""
+    return {
+        "coarse": (cfg.coarse_steps, cfg.coarse_lr, cfg.coarse_step_tolerance),
+        "fine": (cfg.fine_steps, cfg.fine_lr, cfg.fine_step_tolerance),
+    }
 
 
 def _refine_starts(

@@ -66,6 +66,9 @@ class Level:
     # agreement(w2c) -> [0, 1]: how well the render at w2c explains the query (an inlier
     # ratio); the last level's, at the estimate, is the result's confidence
     agreement: Callable[[torch.Tensor], float] | None = None
+    # L-BFGS: the level ends, converged ("ok"), once two evaluations in a row each moved the
+    # twist by at most this (twist units) from the one before; 0: every iteration runs
+    step_tolerance: float = 0.0
 
 
 @dataclass
@@ -158,6 +161,10 @@ class _Stop(Exception):
     """Ends a level early; the message is the level's status."""
 
 
+class _Converged(Exception):
+    """Ends a level early that met its convergence test (status "ok")."""
+
+
 class _Tracker:
     """Every objective evaluation of a level: best pose, patience, bounds, progress."""
 
@@ -226,7 +233,12 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
     level's start.
     The loss is divided by the L1 norm of its first gradient, so that the first step (torch
     takes lr / |g|_1 along -g) is ``lr`` units: 0.01 rad / 1% of the scene distance at lr 1.
+    The level's ``step_tolerance`` (twist units): it ends, converged, once two improving
+    iterations in a row each moved no coordinate of the twist by more than this (torch's own
+    tests are off: its loss-change test stopped fox queries in a flat valley, farther from
+    the truth).
     """
+    step_tolerance = track.level.step_tolerance
     param = torch.zeros(6, requires_grad=True)
     steps = track.level.steps
     opt = torch.optim.LBFGS(
@@ -241,9 +253,30 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
     )
     norm: list[float] = []  # 1 / |g0|_1, fixed at the first evaluation
     outside = 0
+    # The convergence test compares iterates: the best twist seen when L-BFGS starts an
+    # iteration (its line search only accepts a lower loss, so that is the last iterate);
+    # consecutive evaluations are no measure, the line search's trials can lie close.
+    best = {"loss": math.inf, "x": None}
+    iterate = {"n": 0, "x": None, "small": 0}
+
+    def converged() -> bool:
+        n = opt.state[param].get("n_iter", 0)
+        if n == iterate["n"]:
+            return False
+        iterate["n"] = n
+        x = best["x"]
+        # An iteration that found no lower loss moved nothing: it neither counts nor resets
+        # (the patience test handles a level that stops improving).
+        if iterate["x"] is not None and x is not None and x is not iterate["x"]:
+            moved = float((x - iterate["x"]).abs().max())
+            iterate["small"] = iterate["small"] + 1 if moved <= step_tolerance else 0
+        iterate["x"] = x
+        return iterate["small"] >= 2
 
     def closure() -> torch.Tensor:
         nonlocal outside
+        if step_tolerance > 0 and converged():
+            raise _Converged()
         opt.zero_grad(set_to_none=True)
         pose = left_update(param, base, scale)
         if track.outside(pose):
@@ -253,6 +286,8 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
             penalty = 10.0 * (abs(track.best_loss) + 1.0) * (norm[0] if norm else 1.0)
             return (param * 0.0).sum() + penalty
         loss = track.evaluate(pose)
+        if float(loss.detach()) < best["loss"]:
+            best["loss"], best["x"] = float(loss.detach()), param.detach().clone()
         loss.backward()
         if not norm:
             g1 = float(param.grad.abs().sum())
@@ -303,6 +338,8 @@ def refine_pose(
             run(track, base, scale)
         except _Stop as stop:
             status = str(stop)
+        except _Converged:
+            pass
         elapsed = time.perf_counter() - t0
         if math.isnan(initial_loss):
             initial_loss = track.first_loss
