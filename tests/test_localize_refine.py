@@ -182,15 +182,20 @@ def test_confidence_is_the_last_levels_agreement_at_the_estimate():
     assert np.allclose(seen[0].numpy(), res.w2c, atol=1e-6)
 
 
-def test_lbfgs_stops_a_level_once_its_steps_are_below_the_tolerance():
-    """The convergence test ends the level early, as "ok", at the same minimum (a bowl that
-    is not quadratic, so that L-BFGS needs more than a few iterations)."""
-    init = perturb_pose(TARGET, deg=10.0, shift=0.05, seed=1)
+def _steep_bowl():
+    """A bowl that is not quadratic, so that L-BFGS needs more than a few iterations."""
     quadratic = bowl()
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
         return torch.sqrt(quadratic(w2c) - 0.99)
 
+    return objective
+
+
+def test_lbfgs_stops_a_level_once_its_steps_are_below_the_tolerance():
+    """The convergence test ends the level early, as "ok", at the same minimum."""
+    init = perturb_pose(TARGET, deg=10.0, shift=0.05, seed=1)
+    objective = _steep_bowl()
     full = refine_pose(init, [Level("x", objective, 60, 1.0)], 1.0, optimizer="lbfgs")
     level = Level("x", objective, 60, 1.0, step_tolerance=0.1)
     early = refine_pose(init, [level], 1.0, optimizer="lbfgs")
@@ -198,3 +203,16 @@ def test_lbfgs_stops_a_level_once_its_steps_are_below_the_tolerance():
     assert early.levels[0]["steps"] < full.levels[0]["steps"]
     assert rotation_error_deg(early.w2c, TARGET) < 0.05
     assert rotation_error_deg(full.w2c, TARGET) < 0.05
+
+
+def test_the_probe_overrules_a_convergence_test_that_fired_off_the_minimum():
+    """A tolerance far too loose stops the level on the slope; the probe sees it and the
+    level goes on without the test, to the minimum."""
+    init = perturb_pose(TARGET, deg=10.0, shift=0.05, seed=1)
+    level = Level("x", _steep_bowl(), 60, 1.0, step_tolerance=100.0)
+    unprobed = refine_pose(init, [level], 1.0, optimizer="lbfgs", probe=False)
+    assert rotation_error_deg(unprobed.w2c, TARGET) > 0.3  # stopped early, off the minimum
+    res = refine_pose(init, [level], 1.0, optimizer="lbfgs")
+    assert res.levels[0].get("resumed") and res.levels[0]["steps"] <= 60
+    assert res.status == "ok", (res.status, res.probe)
+    assert rotation_error_deg(res.w2c, TARGET) < 0.05

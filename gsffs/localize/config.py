@@ -1,8 +1,9 @@
 """Localization configuration: the refinement schedule and its named profiles.
 
-``cpu`` (the default): L-BFGS, 20 coarse + 30 fine iterations, 5-7 s per fox query on a
-2-core CPU; about the same errors as the paper's Adam schedule in 2.6x fewer renders
-(benchmarks/results/refinement_feature.md, refinement_privacy.md). ``7scenes``,
+``cpu`` (the default): L-BFGS, 20 coarse + up to 30 fine iterations (the fine level ends on
+its convergence test), 3-4 s per fox query on a 2-core CPU; about the same errors as the
+paper's Adam schedule in 2.6x fewer renders (benchmarks/results/refinement_feature.md,
+refinement_privacy.md). ``7scenes``,
 ``cambridge``, ``indoor6``: the paper's Adam steps and learning rates per dataset (appendix
 B.3).
 """
@@ -34,9 +35,11 @@ class LocalizeConfig:
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)
     # L-BFGS ends a level, converged, once two improving iterations in a row moved the twist
     # by at most this (units of 0.01 rad / 1 % of the scene distance); 0: every iteration
-    # runs. The fine one also applies to the photometric level. Off in every profile: 0.05
-    # kept fox's medians with 24 % fewer renders but ended dino_sparse_ring's fine levels
-    # after 4 evaluations, short of the minimum (benchmarks/results/step_tolerance.md).
+    # runs. The fine one also applies to the photometric level; where the probe finds the
+    # estimate off a minimum, the level goes on without it (refine.refine_pose). The cpu
+    # profile's fine 0.05 kept the medians of fox and dino_sparse_ring with 23 % fewer renders
+    # on fox; a coarse one moved a dino query out of 2 deg / 2 % (the search's coarse race
+    # picked another candidate): benchmarks/results/step_tolerance.md.
     coarse_step_tolerance: float = 0.0
     fine_step_tolerance: float = 0.0
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
@@ -72,7 +75,8 @@ class LocalizeConfig:
 
 LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")
 LOCALIZE_PROFILES.register(
-    "cpu", "L-BFGS, 20 coarse + 30 fine iterations, the search where that fails (a 2-core CPU)"
+    "cpu",
+    "L-BFGS, 20 coarse + up to 30 fine iterations, the search where that fails (a 2-core CPU)",
 )(
     lambda: LocalizeConfig(
         20,
@@ -83,6 +87,7 @@ LOCALIZE_PROFILES.register(
         photometric_lr=1.0,
         optimizer="lbfgs",
         search="fallback",
+        fine_step_tolerance=0.05,
     )
 )
 LOCALIZE_PROFILES.register("7scenes", "the paper's Adam schedule for 7-Scenes")(LocalizeConfig)

@@ -105,8 +105,9 @@ def label_objective(
         valid = _valid(out, min_alpha, mask)
         if not valid.any():
             return out.render.sum() * float("nan")
-        s3d = out.render / out.render.sum(-1, keepdim=True).clamp(min=1e-6)
-        p = (1 - smoothing) * s3d.gather(-1, target)[..., 0] + smoothing / k
+        # S3D[k] at the query's label only: one [H, W] division instead of [H, W, K]
+        share = out.render.gather(-1, target)[..., 0] / out.render.sum(-1).clamp(min=1e-6)
+        p = (1 - smoothing) * share + smoothing / k
         nll = -torch.log(p.clamp(min=1e-6))
         return nll[valid].mean()
 

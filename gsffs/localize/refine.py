@@ -38,6 +38,7 @@ of the scene whose few pixels agree (a local minimum of a mean over covered pixe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -330,31 +331,16 @@ def refine_pose(
     initial_loss = math.nan
     status = "ok"
     records = []
+    early = False  # the last level ended on its convergence test
     for level in levels:
-        track = _Tracker(level, bounds, patience, on_step)
-        status = "ok"
-        t0 = time.perf_counter()
-        try:
-            run(track, base, scale)
-        except _Stop as stop:
-            status = str(stop)
-        except _Converged:
-            pass
-        elapsed = time.perf_counter() - t0
+        status, track, early, record = _run_level(
+            run, level, base, scale, bounds, patience, on_step
+        )
         if math.isnan(initial_loss):
             initial_loss = track.first_loss
         if track.best_pose is not None:
             best_pose = orthonormalize(track.best_pose)
-        records.append(
-            {
-                "level": level.name,
-                "steps": track.evaluations,
-                "ms_per_step": 1000 * elapsed / max(track.evaluations, 1),
-                "first_loss": track.first_loss,
-                "best_loss": track.best_loss,
-                "status": status,
-            }
-        )
+        records.append(record)
         # The next level starts from the best pose of this one (the level's objective chose it).
         base = best_pose.clone()
     final = records[-1]["best_loss"] if records else math.nan
@@ -364,6 +350,25 @@ def refine_pose(
     if probe and levels and status in ("ok", "stalled"):
         probed = probe_minimum(levels[-1].objective, best_pose, scale)
         status = probed.status()
+        left = levels[-1].steps - records[-1]["steps"]
+        if early and not probed.minimum and left > 0:
+            # The convergence test fired off a minimum (small steps on a slope): the probe
+            # overrules it, and the level goes on without the test for the rest of its budget
+            # (one record: its steps and time include both parts).
+            rest = dataclasses.replace(levels[-1], steps=left, step_tolerance=0.0)
+            status, track, _, more = _run_level(
+                run, rest, best_pose.clone(), scale, bounds, patience, on_step
+            )
+            if track.best_pose is not None and track.best_loss < final:
+                best_pose, final = orthonormalize(track.best_pose), track.best_loss
+            record = records[-1]
+            spent = record["ms_per_step"] * record["steps"] + more["ms_per_step"] * more["steps"]
+            record["steps"] += more["steps"]
+            record["ms_per_step"] = spent / max(record["steps"], 1)
+            record.update(best_loss=final, status=status, resumed=True)
+            if status in ("ok", "stalled"):
+                probed = probe_minimum(levels[-1].objective, best_pose, scale)
+                status = probed.status()
     agreement = levels[-1].agreement if levels else None
     confidence = agreement(best_pose) if agreement is not None else None
     if status == "ok" and confidence is not None and confidence < min_confidence:
@@ -371,6 +376,30 @@ def refine_pose(
     return RefineResult(
         best_pose.double().numpy(), status, initial_loss, final, records, probed, confidence
     )
+
+
+def _run_level(run, level: Level, base, scale, bounds, patience, on_step):
+    """One level from ``base``: (status, its tracker, whether the convergence test ended it,
+    its record)."""
+    track = _Tracker(level, bounds, patience, on_step)
+    status, early = "ok", False
+    t0 = time.perf_counter()
+    try:
+        run(track, base, scale)
+    except _Stop as stop:
+        status = str(stop)
+    except _Converged:
+        early = True
+    elapsed = time.perf_counter() - t0
+    record = {
+        "level": level.name,
+        "steps": track.evaluations,
+        "ms_per_step": 1000 * elapsed / max(track.evaluations, 1),
+        "first_loss": track.first_loss,
+        "best_loss": track.best_loss,
+        "status": status,
+    }
+    return status, track, early, record
 
 
 def probe_minimum(
