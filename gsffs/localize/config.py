@@ -37,9 +37,10 @@ class LocalizeConfig:
     # by at most this (units of 0.01 rad / 1 % of the scene distance); 0: every iteration
     # runs. The fine one also applies to the photometric level; where the probe finds the
     # estimate off a minimum, the level goes on without it (refine.refine_pose). The cpu
-    # profile's fine 0.05 kept the medians of fox and dino_sparse_ring with 23 % fewer renders
-    # on fox; a coarse one moved a dino query out of 2 deg / 2 % (the search's coarse race
-    # picked another candidate): benchmarks/results/step_tolerance.md.
+    # profile's fine 0.02: at 0.05 the medians of fox and dino_sparse_ring held, but one fox
+    # query ended 1.3 deg off instead of 0.34 with status ok (the probe saw a minimum); a
+    # coarse one moved a dino query out of 2 deg / 2 % (the search's coarse race picked
+    # another candidate): benchmarks/results/step_tolerance.md.
     coarse_step_tolerance: float = 0.0
     fine_step_tolerance: float = 0.0
     # Privacy: the rendered labels are mixed with the uniform distribution by this much before
@@ -87,7 +88,7 @@ LOCALIZE_PROFILES.register(
         photometric_lr=1.0,
         optimizer="lbfgs",
         search="fallback",
-        fine_step_tolerance=0.05,
+        fine_step_tolerance=0.02,
     )
 )
 LOCALIZE_PROFILES.register("7scenes", "the paper's Adam schedule for 7-Scenes")(LocalizeConfig)
