@@ -210,12 +210,11 @@ def test_label_maps_are_what_the_client_sends(trained, tmp_path):
         from_labels, _ = loc.localize_labels(back, scene.cameras[i], [start])
         from_image, _ = loc.localize(i, [start])
         np.testing.assert_allclose(from_labels.w2c, from_image.w2c, atol=1e-9)
-        # the retrieved view is one of the three mapping cameras nearest to the query (on
-        # this ring, 5 and 10 deg away: the label histograms of neighbouring views differ by
-        # about 1 % in cosine, and which of the near ones wins moves between trainings)
-        view_centers = camera_center(loc.views.w2c)
-        nearest = np.argsort(np.linalg.norm(view_centers - centers[i], axis=1))[:3]
-        assert loc.retrieve_labels(back, 1)[0] in nearest
+        # the retrieved view is at most one ring step farther than the nearest mapping camera
+        # (views 5 deg apart; the label histograms of neighbouring views differ by about 1 %
+        # in cosine, and which of the near ones wins moves with float rounding in training)
+        dist = np.linalg.norm(camera_center(loc.views.w2c) - centers[i], axis=1)
+        assert dist[loc.retrieve_labels(back, 1)[0]] <= 2.05 * dist.min(), dist
     with pytest.raises(InputError, match="computed from a"):
         loc.label_levels(q, scene.cameras[0].at_stride(2))
 

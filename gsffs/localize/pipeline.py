@@ -218,7 +218,8 @@ class Localizer:
             args = (self.splats, self.channels[lv], enc[lv][0], level_cam, cfg.min_alpha)
             obj = feature_objective(*args, n_threads=self.n_threads)
             agree = feature_agreement(*args, n_threads=self.n_threads)
-            out.append(Level(lv, obj, *steps[lv][:2], agree, steps[lv][2]))
+            n_steps, lr, tolerance = steps[lv]
+            out.append(Level(lv, obj, n_steps, lr, agree, tolerance))
         return out
 
     def label_levels(self, q: QueryLabels, camera: PinholeCamera) -> list[Level]:
@@ -252,7 +253,8 @@ class Localizer:
             args = (self.splats, self.channels[lv], labels2d, level_cam, cfg.min_alpha)
             obj = label_objective(*args, n_threads=self.n_threads, smoothing=cfg.label_smoothing)
             agree = label_agreement(*args, n_threads=self.n_threads)
-            out.append(Level(lv, obj, *steps[lv][:2], agree, steps[lv][2]))
+            n_steps, lr, tolerance = steps[lv]
+            out.append(Level(lv, obj, n_steps, lr, agree, tolerance))
         return out
 
     def localize(self, i: int, starts: list[np.ndarray], on_step=None) -> tuple[RefineResult, dict]:

@@ -67,8 +67,8 @@ class Level:
     # agreement(w2c) -> [0, 1]: how well the render at w2c explains the query (an inlier
     # ratio); the last level's, at the estimate, is the result's confidence
     agreement: Callable[[torch.Tensor], float] | None = None
-    # L-BFGS: the level ends, converged ("ok"), once two evaluations in a row each moved the
-    # twist by at most this (twist units) from the one before; 0: every iteration runs
+    # L-BFGS: the level ends, converged ("ok"), once two improving iterations in a row each
+    # moved the twist by at most this (twist units); 0: every iteration runs
     step_tolerance: float = 0.0
 
 
