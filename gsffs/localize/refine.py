@@ -257,7 +257,7 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
     # The convergence test compares iterates: the best twist seen when L-BFGS starts an
     # iteration (its line search only accepts a lower loss, so that is the last iterate);
     # consecutive evaluations are no measure, the line search's trials can lie close.
-    best = {"loss": math.inf, "x": None}
+    best = {"x": None}  # the twist of the tracker's best pose
     iterate = {"n": 0, "x": None, "small": 0}
 
     def converged() -> bool:
@@ -287,8 +287,8 @@ def _run_lbfgs(track: _Tracker, base: torch.Tensor, scale: torch.Tensor) -> None
             penalty = 10.0 * (abs(track.best_loss) + 1.0) * (norm[0] if norm else 1.0)
             return (param * 0.0).sum() + penalty
         loss = track.evaluate(pose)
-        if float(loss.detach()) < best["loss"]:
-            best["loss"], best["x"] = float(loss.detach()), param.detach().clone()
+        if track.since_best == 0:  # the tracker just took this pose as its best
+            best["x"] = param.detach().clone()
         loss.backward()
         if not norm:
             g1 = float(param.grad.abs().sum())

@@ -274,8 +274,9 @@ def backward_kernel(
         if max_last == 0:
             continue
 
-        # The entries up to the tile's last blended one (the lists hold no entry that cannot
-        # reach a pixel of its tile: bin_gaussians bounds them by the alpha cut).
+        # The entries up to the tile's last blended one, with no per-entry range test:
+        # bin_gaussians' lists hold only entries that can pass the alpha cut in their tile
+        # (any other entry is still exact here, its alphas are 0; it only costs time).
         list_ids = flatten_ids[start : start + max_last]
         d_act = dout[:n_act]
         weights = np.empty((BLOCK, n_act), dtype)  # rows of the block's entries that blend
