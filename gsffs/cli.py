@@ -952,11 +952,13 @@ def _privacy_audit_arguments(p: argparse.ArgumentParser) -> None:
 def privacy_audit(args: argparse.Namespace) -> int:
     from gsffs.audit.config import AUDIT_PROFILES
     from gsffs.audit.family import build_family
+    from gsffs.audit.inputs import check_kinds
     from gsffs.audit.protocol import run_audit
     from gsffs.configs import apply_overrides, parse_set_args
     from gsffs.outputs import check_output_folder
 
     cfg = apply_overrides(AUDIT_PROFILES[args.profile], parse_set_args(args.overrides))
+    check_kinds(list(cfg.kinds))  # before the family's training, not after it
     train, evaluate, corpus = list(args.train_scenes), args.eval_scene, list(args.corpus)
     if evaluate is None and (train or corpus):
         raise InputError("--train-scenes and --corpus need --eval-scene (the held-out runs)")

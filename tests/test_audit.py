@@ -262,6 +262,10 @@ def test_command_without_scenes_builds_and_audits_the_room_family(tmp_path):
         "room_seed1_scene",
         "room_seed2_scene",
     ]
+    # The attacker learns at the scale it is scored at: corpus rooms load at the held-out
+    # room's working width (at native / 8 they were thumbnails the inverter could not carry over).
+    held_out = load_scene(out / "scenes" / "room_seed0" / "scene")
+    assert {s["width"] for s in report["protocol"]["corpus"]} == {held_out.cameras[0].width}
     # corpus rooms are generated, not trained
     assert not (out / "scenes" / "room_seed1" / "run").exists()
     model = out / "scenes" / "room_seed0" / "run" / "model" / "scene.safetensors"

@@ -252,6 +252,10 @@ def test_errors_speak_of_the_command_that_was_run(run, tmp_path, capsys):
     one_line_error(rc, err, "export-private needs the full model")
     rc, err = run_cli(capsys, "privacy-audit", "--data", run["data"], "--out", tmp_path / "a")
     one_line_error(rc, err, "--eval-scene")
+    # A bad list is refused before the room family is generated and trained (minutes), not after.
+    rc, err = run_cli(capsys, "privacy-audit", "--out", tmp_path / "b", "--set", "kinds=[rgb]")
+    one_line_error(rc, err, "input kinds must be among")
+    assert not (tmp_path / "b" / "scenes").exists()
 
 
 def test_the_run_records_its_data_path_resolved(run):

@@ -49,7 +49,9 @@ class AuditConfig:
     seed: int = 0
     n_threads: int = 0  # torch and numba threads; 0 = leave as they are
     kinds: list[str] = field(default_factory=lambda: list(INPUT_KINDS))
-    corpus_downscale: float = 8.0  # real scenes given as corpus load at native size / this
+    # Corpus scenes load at native size / this; 0 = auto: at the held-out scenes' image width
+    # (protocol.corpus_downscale), the scale the inverters are scored at.
+    corpus_downscale: float = 0.0
     # Evenly subsample each scene's views (0 = all): bounds the maps held in memory (a
     # 240x135 view is about 11 MB of maps); the inverter sees iterations x batch crops anyway.
     max_views_per_scene: int = 100

@@ -136,6 +136,19 @@ def load_audit_scene(
     return AuditScene(name, Path(run), model_file, model, private, private_file, scene, storage)
 
 
+def corpus_downscale(folder: str | Path, configured: float, target_width: float) -> float:
+    """The downscale a corpus scene loads at: ``configured`` if positive, else (0, auto) the
+    one that brings its median image width to ``target_width``, the held-out scenes' working
+    width. The inverter is scored at the targets' scale, so it must learn at that scale: a
+    U-Net that learnt from thumbnails (generated rooms at native / 8 are 20 px wide) does not
+    carry over to 160 px views, whatever its capacity."""
+    if configured > 0:
+        return float(configured)
+    native = load_scene(folder, downscale=1.0)
+    width = float(np.median([c.width for c in native.cameras]))
+    return max(1.0, width / max(target_width, 1.0))
+
+
 def _scene_images(scene: Scene, indices: list[int]) -> list[torch.Tensor]:
     return [torch.from_numpy(scene.load_image(i)).permute(2, 0, 1).contiguous() for i in indices]
 
@@ -231,11 +244,14 @@ def run_audit(
         idx = subsample(list(range(len(scene))), cfg.max_views_per_scene)
         images += _scene_images(scene, idx)
         sources.append({"name": name, "kind": "trained run (its images)", "num_views": len(idx)})
+    target_width = float(np.median([c.width for t in targets for c in t.scene.cameras]))
     for folder, name in zip(folders, folder_names, strict=True):
-        scene = load_scene(folder, downscale=cfg.corpus_downscale)
+        downscale = corpus_downscale(folder, cfg.corpus_downscale, target_width)
+        scene = load_scene(folder, downscale=downscale)
         idx = subsample(list(range(len(scene))), cfg.max_views_per_scene)
         images += _scene_images(scene, idx)
-        sources.append({"name": name, "kind": "corpus scene", "num_views": len(idx)})
+        sources.append({"name": name, "kind": "corpus scene", "num_views": len(idx),
+                        "downscale": downscale, "width": scene.cameras[0].width})  # fmt: skip
     eval_views: dict[str, list[int]] = {}
     splits: dict[str, dict] = {}
     for t in targets:
@@ -425,7 +441,12 @@ def markdown_report(report: dict, out: Path) -> str:
     """The human report: protocol, the gate, the attack tables, the comparison, storage,
     examples."""
     p, cfg = report["protocol"], report["config"]
-    corpus = ", ".join(f"`{s['name']}` ({s['num_views']} images, {s['kind']})" for s in p["corpus"])
+    corpus = ", ".join(
+        f"`{s['name']}` ({s['num_views']} images"
+        + (f" {s['width']} px wide" if "width" in s else "")
+        + f", {s['kind']})"
+        for s in p["corpus"]
+    )
     lines = [
         "# Privacy audit: image inversion attack",
         "",
