@@ -837,7 +837,8 @@ def query_labels_cmd(args: argparse.Namespace) -> int:
     stems = output_stems([scene.names[i] for i in queries])
     for i in queries:
         path = Path(args.out) / f"{stems[scene.names[i]]}.labels.safetensors"
-        q = query_labels(model.encoders, scene.load_image(i), scene.cameras[i], scene.names[i])
+        image, cam = scene.load_image(i), scene.cameras[i]
+        q = query_labels(model.encoders, image, cam, scene.names[i], list(model.levels))
         save_query_labels(path, q)
     print(f"wrote the label maps of {len(queries)} queries to {args.out}")
     return 0
@@ -857,6 +858,14 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     _add_format_option(p)
     p.add_argument(
         "--no-views", action="store_true", help="store no mapping cameras (geometry and labels)"
+    )
+    p.add_argument(
+        "--levels",
+        nargs="+",
+        default=None,
+        choices=["coarse", "fine"],
+        help="keep the labels of these levels only (default: all; localization then uses "
+        "those alone, and the file leaks less: see the privacy audit's private_levels)",
     )
 
 
@@ -886,7 +895,7 @@ def export_private_cmd(args: argparse.Namespace) -> int:
                 args.model,
             )
         views = MapViews.from_scene(load_scene(data, format=args.format, downscale=model.downscale))
-    report = export_private(model, args.out, views)
+    report = export_private(model, args.out, views, args.levels)
     mib = 1024 * 1024
     print(
         f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "

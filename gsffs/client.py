@@ -102,7 +102,7 @@ class ClientNets:
         self, image: np.ndarray, camera: PinholeCamera | None = None, name: str | None = None
     ) -> QueryLabels:
         """The label maps of ``image`` ([H, W, 3] float in [0, 1], working resolution)."""
-        return query_labels(self.encoders, image, camera, name)
+        return query_labels(self.encoders, image, camera, name, self.levels)
 
 
 def _known_wire_version(version: int) -> str | None:

@@ -252,3 +252,31 @@ def test_the_private_file_alone_localizes_label_maps(trained, tmp_path):
     assert bare.views is None
     with pytest.raises(InputError, match="holds no mapping views"):
         Localizer(bare, None, "privacy", cfg)
+
+
+def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(trained, tmp_path):
+    """export_private(levels=["coarse"]): the file keeps the coarse labels only (the fine ones,
+    the more detailed map, are not in it), a client sends the coarse map only, and privacy
+    localization refines at that level alone."""
+    from gsffs.checkpoint import load_checkpoint
+    from gsffs.localize.pipeline import initial_poses
+    from gsffs.localize.query import query_labels
+
+    scene, model, _ = trained
+    path = tmp_path / "coarse.safetensors"
+    export_private(model, path, MapViews.from_scene(scene), levels=["coarse"])
+    tensors, meta = load_checkpoint(path)
+    assert meta["levels"] == ["coarse"]
+    assert [k for k in tensors if k.startswith("labels.")] == ["labels.coarse"]
+    coarse = PrivateScene.load(path)
+    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    server = Localizer(coarse, None, "privacy", cfg, n_threads=1)
+    i = scene.split("query")[0]
+    q = query_labels(coarse.encoders, scene.load_image(i), scene.cameras[i], "q.png", coarse.levels)
+    assert set(q.labels) == {"coarse"}
+    best, _ = server.localize_labels(q)
+    assert [lv["level"] for lv in best.levels if not lv["level"].startswith("search")] == ["coarse"]
+    start = initial_poses(Localizer(model, scene, "privacy", cfg, n_threads=1), [i])[i][0]
+    assert np.isfinite(best.w2c).all() and not np.allclose(best.w2c, start)
+    with pytest.raises(InputError, match="private levels must be among"):
+        export_private(model, tmp_path / "x.safetensors", levels=["middle"])

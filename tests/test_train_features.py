@@ -38,6 +38,20 @@ def _from_geometry(geo, dst):
     shutil.copy(geo / "checkpoints" / "latest.safetensors", dst / "checkpoints")
 
 
+def test_init_refuses_a_run_past_its_geometry_phase(scene_and_geometry, tmp_path):
+    """--stage features --init RUN with a run that already trained features: continuing its
+    checkpoint would silently ignore the new run's feature settings (num_classes, ...)."""
+    from gsffs.errors import InputError
+
+    scene, geo = scene_and_geometry
+    Trainer(scene, _cfg(GEOMETRY + 2), tmp_path / "joint").start_from_geometry(geo)
+    Trainer(scene, _cfg(GEOMETRY + 2), tmp_path / "joint").train(resume=True, progress=False)
+    again = Trainer(scene, _cfg(GEOMETRY + 4, **{"features.num_classes": 5}), tmp_path / "b")
+    with pytest.raises(InputError, match="in or past its joint phase"):
+        again.start_from_geometry(tmp_path / "joint")
+    assert not (tmp_path / "b" / "checkpoints" / "latest.safetensors").exists()
+
+
 def test_joint_phase_trains_checkpoints_resumes_and_exports(scene_and_geometry, tmp_path):
     scene, geo = scene_and_geometry
     _from_geometry(geo, tmp_path / "a")

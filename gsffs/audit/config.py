@@ -57,6 +57,9 @@ class AuditConfig:
     max_views_per_scene: int = 100
     split_gap: float = 0.1  # single-scene split: drop views this close to the cut (of range)
     num_examples: int = 4  # triptych PNGs of held-out views
+    # The label levels the audited private scenes keep (export_private's levels; empty: all
+    # of the model's): label renders and the client's segmentation carry these levels only.
+    private_levels: list[str] = field(default_factory=list)
     log_interval: int = 20
     family: FamilyConfig = field(default_factory=FamilyConfig)
 

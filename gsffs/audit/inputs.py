@@ -38,7 +38,7 @@ from gsffs.audit.config import INPUT_KINDS
 from gsffs.data import Scene
 from gsffs.errors import InputError
 from gsffs.model.encoders import upsample_features
-from gsffs.model.scene_file import PrivateScene, SceneModel
+from gsffs.model.scene_file import LEVELS, PrivateScene, SceneModel
 from gsffs.render import rasterize
 from gsffs.train.nvs import render_image
 
@@ -109,7 +109,7 @@ def image_maps(private: PrivateScene, image: torch.Tensor, kinds: list[str]) -> 
     if "features" in kinds:
         enc = private.encoders(image.permute(2, 0, 1)[None])
         per_level = []
-        for lv in private.levels:
+        for lv in LEVELS:  # a feature render has every level, whatever labels the file keeps
             f = F.normalize(enc[lv][0], dim=0)
             if lv == "coarse":
                 f = upsample_features(f[None], private.encoders.coarse_stride, size)[0]

@@ -113,11 +113,17 @@ def _data_path(model: SceneModel, model_file: Path) -> Path:
 
 
 def load_audit_scene(
-    run: str | Path, name: str, out: Path, progress: bool = False, data: str | Path | None = None
+    run: str | Path,
+    name: str,
+    out: Path,
+    progress: bool = False,
+    data: str | Path | None = None,
+    levels: Sequence[str] | None = None,
 ) -> AuditScene:
-    """Load a trained run with features, export its private scene into ``out/private`` and
-    read it back from the file (what an attacker holds), with the storage audit. ``data``:
-    the run's scene, where it is no longer at the path the run recorded."""
+    """Load a trained run with features, export its private scene (the labels of ``levels``,
+    default all) into ``out/private`` and read it back from the file (what an attacker
+    holds), with the storage audit. ``data``: the run's scene, where it is no longer at the
+    path the run recorded."""
     model_file = resolve_model_path(run)
     model = SceneModel.load(model_file)
     if model.features is None:
@@ -130,7 +136,7 @@ def load_audit_scene(
     private_file = out / "private" / f"{name}.safetensors"
     if progress:
         print(f"[privacy-audit] {name}: exporting the private scene -> {private_file}")
-    export_private(model, private_file)
+    export_private(model, private_file, levels=levels)
     private = PrivateScene.load(private_file)
     storage = storage_audit(model_file, private_file)
     return AuditScene(name, Path(run), model_file, model, private, private_file, scene, storage)
@@ -231,7 +237,7 @@ def run_audit(
     eval_names = names[len(train_only) : len(train_only) + len(evals)]
     folder_names = names[len(train_only) + len(evals) :]
     targets = [
-        load_audit_scene(r, n, out, progress, data=eval_data)
+        load_audit_scene(r, n, out, progress, data=eval_data, levels=cfg.private_levels)
         for r, n in zip(evals, eval_names, strict=True)
     ]
 

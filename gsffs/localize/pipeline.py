@@ -130,7 +130,8 @@ class Localizer:
         if self.encoders is None:
             raise InputError(f"retrieval {kind!r} needs a model with encoders")
         if kind == "labels":
-            return self._label_descriptor(query_labels(self.encoders, image))
+            q = query_labels(self.encoders, image, levels=list(self.channels))
+            return self._label_descriptor(q)
         with torch.no_grad():
             enc = self.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
         return gem_pool(enc["coarse"][0]).numpy()
@@ -205,7 +206,8 @@ class Localizer:
                 )
             ]
         if self.mode == "privacy":
-            return self.label_levels(query_labels(self.encoders, image), cam)
+            q = query_labels(self.encoders, image, levels=list(self.channels))
+            return self.label_levels(q, cam)
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
         stride = self.encoders.coarse_stride

@@ -15,6 +15,7 @@ name and pinhole intrinsics in the metadata: everything a privacy server needs o
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,9 +46,11 @@ def query_labels(
     image: np.ndarray,
     camera: PinholeCamera | None = None,
     name: str | None = None,
+    levels: Sequence[str] | None = None,
 ) -> QueryLabels:
     """The label maps of ``image`` ([H, W, 3] float in [0, 1]) under the scene's nets, with
-    the image's intrinsics and name where given (they travel with the maps)."""
+    the image's intrinsics and name where given (they travel with the maps); of ``levels``
+    only where given (a private scene's levels: a client sends no map the scene cannot use)."""
     if camera is not None and (camera.width, camera.height) != image.shape[1::-1]:
         raise InputError(
             f"the image is {image.shape[1]}x{image.shape[0]}, its camera "
@@ -56,13 +59,15 @@ def query_labels(
     h, w = image.shape[:2]
     with torch.no_grad():
         out = encoders(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None])
-    levels = {
+    maps = {
         key[: -len("_logits")]: out[key][0].argmax(0).numpy().astype(np.int64)
         for key in out
-        if key.endswith("_logits")
+        if key.endswith("_logits") and (levels is None or key[: -len("_logits")] in levels)
     }
+    if not maps:
+        raise InputError(f"the nets have none of the levels {list(levels or [])}")
     k = int(next(v for key, v in out.items() if key.endswith("_logits")).shape[1])
-    return QueryLabels(levels, w, h, k, camera, name)
+    return QueryLabels(maps, w, h, k, camera, name)
 
 
 def save_query_labels(path: str | Path, q: QueryLabels) -> None:

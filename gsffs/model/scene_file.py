@@ -32,6 +32,7 @@ bad value is one ``InputError`` naming the file and the problem.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -328,15 +329,19 @@ def load_model(path: str | Path) -> SceneModel | PrivateScene:
 
 @torch.no_grad()
 def private_tensors(
-    model: SceneModel, views: MapViews | None = None
+    model: SceneModel, views: MapViews | None = None, levels: Sequence[str] | None = None
 ) -> tuple[dict[str, torch.Tensor], dict]:
     """The tensors and metadata of the private scene of a trained feature model, with the
-    mapping ``views`` where given."""
+    mapping ``views`` where given, keeping the labels of ``levels`` (default: all the model's;
+    fewer levels leak less and localize with those alone)."""
     if model.features is None:
         raise InputError(
             "this model has no feature field (train the joint phase: gsffs train --stage all)",
             model.path,
         )
+    kept = list(model.levels) if not levels else list(dict.fromkeys(levels))
+    if [lv for lv in kept if lv not in model.levels]:
+        raise InputError(f"private levels must be among {list(model.levels)}, got {kept}")
     splats = model.splats()
     tensors = {
         "geometry.means": splats.means.contiguous(),
@@ -345,13 +350,13 @@ def private_tensors(
         "geometry.opacities": splats.opacities.contiguous(),
     }
     field = model.features
-    for lv in model.levels:
+    for lv in kept:
         labels = field.prototypes[lv].hard_labels(model.level_channels(lv))
         tensors[f"labels.{lv}"] = labels.to(torch.int32).contiguous()
     tensors.update({f"encoders.{k}": v for k, v in field.encoders.tensors().items()})
     meta = {
         "kind": PRIVATE_KIND,
-        "levels": model.levels,
+        "levels": kept,
         "num_classes": field.cfg.num_classes,
         "encoders": field.encoders.config,
         "num_gaussians": len(model.gaussians),
@@ -394,10 +399,16 @@ def bytes_by_class(tensors: dict[str, torch.Tensor], levels: list[str]) -> dict[
     return out
 
 
-def export_private(model: SceneModel, path: str | Path, views: MapViews | None = None) -> dict:
+def export_private(
+    model: SceneModel,
+    path: str | Path,
+    views: MapViews | None = None,
+    levels: Sequence[str] | None = None,
+) -> dict:
     """Write the private scene of a trained feature model (with the mapping ``views`` where
-    given: a server then localizes from the file alone); returns a storage report."""
-    tensors, meta = private_tensors(model, views)
+    given: a server then localizes from the file alone; the labels of ``levels``, default
+    all); returns a storage report."""
+    tensors, meta = private_tensors(model, views, levels)
     save_checkpoint(path, tensors, meta)
     n = meta["num_gaussians"]
     classes = bytes_by_class(tensors, meta["levels"])

@@ -137,7 +137,8 @@ def _labels(localizer, i: int):
     from gsffs.localize.query import query_labels
 
     scene = localizer.scene
-    return query_labels(localizer.encoders, scene.load_image(i), scene.cameras[i], scene.names[i])
+    image, cam = scene.load_image(i), scene.cameras[i]
+    return query_labels(localizer.encoders, image, cam, scene.names[i], list(localizer.channels))
 
 
 def _start_serve_without_http() -> bool:

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from gsffs.atomic import write_png_atomic, write_text_atomic
-from gsffs.checkpoint import load_checkpoint, save_checkpoint
+from gsffs.checkpoint import load_checkpoint, read_checkpoint_meta, save_checkpoint
 from gsffs.configs import to_dict
 from gsffs.data.depth_points import points_from_depth
 from gsffs.data.scene import Scene
@@ -518,6 +518,15 @@ class Trainer:
                 )
             self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
             if src.resolve() != self.checkpoint_path.resolve():
+                at = int(read_checkpoint_meta(src).get("iteration", -1))
+                if at > self.g.iterations:
+                    # Its checkpoint holds a joint phase (features, labels): continuing it
+                    # would ignore this run's feature settings, or end at once if finished.
+                    raise InputError(
+                        f"--init needs a run at the end of its geometry phase (iteration "
+                        f"{self.g.iterations}); this one is at {at}, in or past its joint phase",
+                        src,
+                    )
                 tmp = self.checkpoint_path.with_name(self.checkpoint_path.name + ".copying")
                 shutil.copyfile(src, tmp)  # then rename: a killed copy is never read
                 tmp.replace(self.checkpoint_path)
