@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -50,6 +51,13 @@ def open_trained_run(args: argparse.Namespace):
 
     set_threads(args.threads)
     return load_scene(args.data, downscale=args.downscale), load_model(args.run)
+
+
+def repo_relative(path: str | Path) -> str:
+    """``path`` relative to the repository (what a committed report may quote; never this
+    machine's folders)."""
+    root = Path(__file__).resolve().parent.parent
+    return os.path.relpath(Path(path).resolve(), root)
 
 
 def write_report(json_path: str | Path | None, report: dict, table: str) -> None:

@@ -32,20 +32,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_report  # noqa: E402
+from common import repo_relative, write_report  # noqa: E402
 
 
 def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
-
-
-def _rel(path: Path) -> str:
-    """A path relative to the working directory where it lies below it (never this
-    machine's folders in a committed report)."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return Path(path).name
 
 
 def localize_private(run: Path, levels: list[str], out: Path, threads: int) -> dict:
@@ -58,7 +49,7 @@ def localize_private(run: Path, levels: list[str], out: Path, threads: int) -> d
 
     model = SceneModel.load(run)
     scene = load_scene(model.meta["data"], downscale=model.downscale)
-    private_file = out / f"{_slug(_rel(run))}_private.safetensors"
+    private_file = out / f"{_slug(repo_relative(run))}_private.safetensors"
     export_private(model, private_file, MapViews.from_scene(scene), levels=levels)
     private = PrivateScene.load(private_file)
     loc = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=threads)
@@ -107,7 +98,7 @@ def benchmark(args: argparse.Namespace) -> dict:
             for kind, s in report["summary"].items()
         }
         print(f"[tradeoff] {name}: privacy localization")
-        per_run = {_rel(Path(r)): localize_private(Path(r), levels, out, args.threads)
+        per_run = {repo_relative(Path(r)): localize_private(Path(r), levels, out, args.threads)
                    for r in runs}  # fmt: skip
         loc = {
             key: float(np.mean([v[key] for v in per_run.values()]))
@@ -117,14 +108,14 @@ def benchmark(args: argparse.Namespace) -> dict:
         loc["num_ok"] = sum(v["num_ok"] for v in per_run.values())
         loc["num_queries"] = sum(v["num_queries"] for v in per_run.values())
         variants.append({
-            "name": name, "levels": levels, "runs": [_rel(Path(r)) for r in runs],
+            "name": name, "levels": levels, "runs": [repo_relative(Path(r)) for r in runs],
             "attack": attack, "localization": loc, "localization_per_run": per_run,
-            "audit": _rel(out / "audit.json"),
+            "audit": repo_relative(out / "audit.json"),
         })  # fmt: skip
         print(f"[tradeoff] {name}: {attack} {loc}")
     return {
         "kind": "privacy_tradeoff",
-        "corpus": [_rel(Path(c)) for c in args.corpus],
+        "corpus": [repo_relative(Path(c)) for c in args.corpus],
         "kinds": args.kinds,
         "command": shlex.join(["python", "benchmarks/privacy_tradeoff.py", *sys.argv[1:]]),
         "variants": variants,

@@ -20,12 +20,7 @@ import sys
 import time
 
 import numpy as np
-from common import write_report
-
-
-def _rel(path: str) -> str:
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    return os.path.relpath(os.path.abspath(path), root)
+from common import repo_relative, write_report
 
 
 def run_scene(data: str, downscale: int, run: str, tolerances, threads: int) -> list[dict]:
@@ -63,7 +58,7 @@ def run_scene(data: str, downscale: int, run: str, tolerances, threads: int) -> 
                 ok += res.status == "ok"
             rows.append(
                 {
-                    "scene": _rel(data),
+                    "scene": repo_relative(data),
                     "mode": mode,
                     "coarse_step_tolerance": coarse_tol,
                     "fine_step_tolerance": fine_tol,

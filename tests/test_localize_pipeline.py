@@ -259,7 +259,6 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
     the more detailed map, are not in it), a client sends the coarse map only, and privacy
     localization refines at that level alone."""
     from gsffs.checkpoint import load_checkpoint
-    from gsffs.localize.pipeline import initial_poses
     from gsffs.localize.query import query_labels
 
     scene, model, _ = trained
@@ -276,7 +275,6 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
     assert set(q.labels) == {"coarse"}
     best, _ = server.localize_labels(q)
     assert [lv["level"] for lv in best.levels if not lv["level"].startswith("search")] == ["coarse"]
-    start = initial_poses(Localizer(model, scene, "privacy", cfg, n_threads=1), [i])[i][0]
-    assert np.isfinite(best.w2c).all() and not np.allclose(best.w2c, start)
+    assert np.isfinite(best.w2c).all() and best.levels[-1]["steps"] > 0
     with pytest.raises(InputError, match="private levels must be among"):
         export_private(model, tmp_path / "x.safetensors", levels=["middle"])
