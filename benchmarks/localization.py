@@ -19,6 +19,7 @@ method's pose file into --out.
 
     python benchmarks/localization.py --data PATH [--downscale 8] [--run RUN_DIR] [--json OUT]
         [--threads N] [--workers N] [--out DIR] [--quick] [--localize-set KEY=VALUE]
+        [--methods feature,privacy,...]
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from gsffs.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_RECORD = "benchmark_train.json"  # written into the run folder this benchmark trains
+METHODS = ("feature", "privacy", "privacy-labels", "photometric", "structure")
 
 
 def _set_threads(threads: int | None) -> int:
@@ -150,6 +152,60 @@ def structure_map_bytes(smap) -> int:
     return int(per_image + sum(p.nbytes for p in smap.point_of.values()) + smap.points.nbytes)
 
 
+def structure_row(args, scene, queries, feature, scfg, retrieval: str, record):
+    """The SIFT + PnP row; (the pairs it matched against or None, its map's build seconds)."""
+    from gsffs.atomic import write_json_atomic
+    from gsffs.data import load_scene
+    from gsffs.localize.structure import build_structure_map, localize_structure
+
+    out, n, downscale = Path(args.out), len(queries), feature.model.downscale
+    pairs = None
+    if args.structure_retrieval == "pipeline":
+        # The GSFFs starts' retrieval at the model's resolution (its top 1 is their start),
+        # handed over as pairs so a --structure-downscale scene gets the very same images.
+        k = scfg.top_k
+        pairs = {
+            scene.names[i]: [
+                scene.names[feature.mapping[j]] for j in feature.retrieve(scene.load_image(i), k)
+            ]
+            for i in queries
+        }
+    sdown = downscale if args.structure_downscale is None else args.structure_downscale
+    sscene = (
+        scene if sdown == downscale else load_scene(args.data, format=args.format, downscale=sdown)
+    )
+    t0 = time.perf_counter()
+    smap = build_structure_map(sscene, scfg)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    results = localize_structure(sscene, queries, scfg, pairs=pairs, structure_map=smap)
+    wall = time.perf_counter() - t0
+    write_json_atomic(
+        out / "poses_structure.json",
+        {"config": dataclasses.asdict(scfg), "queries": [r.record() for r in results]},
+    )
+    scam = sscene.cameras[queries[0]]
+    record(
+        "structure (SIFT + PnP)",
+        {r.name: r.w2c for r in results},
+        "poses_structure.txt",
+        sum(r.seconds for r in results) / n,
+        wall,
+        structure_map_bytes(smap),
+        {
+            "num_ok": sum(r.status == "ok" for r in results),
+            "retrieval": f"pipeline ({retrieval})" if pairs is not None else "thumbnail",
+            "downscale": sdown,
+            "resolution": f"{scam.width}x{scam.height}",
+            "build_seconds": build_s,
+            "map": smap.stats,
+            "median_inliers": float(np.median([r.num_inliers for r in results])),
+        },
+    )
+
+    return pairs, build_s
+
+
 def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.atomic import write_json_atomic, write_text_atomic
     from gsffs.configs import apply_overrides, parse_set_args
@@ -159,11 +215,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.evaluate import evaluate_poses, markdown_table
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
-    from gsffs.localize.structure import (
-        StructureConfig,
-        build_structure_map,
-        localize_structure,
-    )
+    from gsffs.localize.structure import StructureConfig
     from gsffs.model.scene_file import MapViews, export_private, load_model
 
     t_start = time.perf_counter()
@@ -243,7 +295,11 @@ def benchmark(args: argparse.Namespace) -> dict:
         ("GSFFs-PR Privacy, label retrieval", "privacy", private_path,
          storage["private_scene_bytes"]),
     )  # fmt: skip
+    chosen = set(args.methods.split(","))
     for name, mode, model_path, size in runs:
+        method = "privacy-labels" if name.endswith("label retrieval") else mode
+        if method not in chosen:
+            continue
         if mode == "feature":
             loc = feature
         elif mode == "privacy":  # from the exported file, not the full model in memory
@@ -281,49 +337,9 @@ def benchmark(args: argparse.Namespace) -> dict:
         record(name, poses, f"{stem}.txt", secs, wall, size, extra)
 
     scfg = StructureConfig()
-    pairs = None
-    if args.structure_retrieval == "pipeline":
-        # The GSFFs starts' retrieval at the model's resolution (its top 1 is their start),
-        # handed over as pairs so a --structure-downscale scene gets the very same images.
-        k = scfg.top_k
-        pairs = {
-            scene.names[i]: [
-                scene.names[feature.mapping[j]] for j in feature.retrieve(scene.load_image(i), k)
-            ]
-            for i in queries
-        }
-    sdown = downscale if args.structure_downscale is None else args.structure_downscale
-    sscene = (
-        scene if sdown == downscale else load_scene(args.data, format=args.format, downscale=sdown)
-    )
-    t0 = time.perf_counter()
-    smap = build_structure_map(sscene, scfg)
-    build_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    results = localize_structure(sscene, queries, scfg, pairs=pairs, structure_map=smap)
-    wall = time.perf_counter() - t0
-    write_json_atomic(
-        out / "poses_structure.json",
-        {"config": dataclasses.asdict(scfg), "queries": [r.record() for r in results]},
-    )
-    scam = sscene.cameras[queries[0]]
-    record(
-        "structure (SIFT + PnP)",
-        {r.name: r.w2c for r in results},
-        "poses_structure.txt",
-        sum(r.seconds for r in results) / n,
-        wall,
-        structure_map_bytes(smap),
-        {
-            "num_ok": sum(r.status == "ok" for r in results),
-            "retrieval": f"pipeline ({retrieval})" if pairs is not None else "thumbnail",
-            "downscale": sdown,
-            "resolution": f"{scam.width}x{scam.height}",
-            "build_seconds": build_s,
-            "map": smap.stats,
-            "median_inliers": float(np.median([r.num_inliers for r in results])),
-        },
-    )
+    pairs, build_s = None, None
+    if "structure" in chosen:
+        pairs, build_s = structure_row(args, scene, queries, feature, scfg, retrieval, record)
 
     mib = 1024 * 1024
     rows = []
@@ -337,6 +353,14 @@ def benchmark(args: argparse.Namespace) -> dict:
         markdown_table(reports), ["ok", "s / query", "wall s / query", "model (MiB)"], rows
     )
     cam = scene.cameras[queries[0]]
+    structure_note = "structure: not run"
+    if build_s is not None:
+        m = methods["structure (SIFT + PnP)"]
+        structure_note = (
+            f"structure: SIFT, matching, PnP at {m['resolution']}, "
+            f"{'retrieval given' if pairs is not None else 'with thumbnail retrieval'}; its map "
+            f"took {build_s:.1f} s to build"
+        )
     tr = training
     train_s = "n/a" if tr.get("train_seconds") is None else f"{tr['train_seconds']:.0f} s"
     peak = "n/a" if tr.get("peak_rss_mib") is None else f"{tr['peak_rss_mib']:.0f} MiB"
@@ -352,9 +376,9 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"{storage['private_scene_bytes'] / mib:.2f} MiB ({storage['num_gaussians']} Gaussians). "
         "s / query: per-query time as recorded by each method (retrieval: describing the "
         "mapping images once, then the queries; GSFFs: refinement only; "
-        f"structure: SIFT, matching, PnP at {scam.width}x{scam.height}, "
-        f"{'retrieval given' if pairs is not None else 'with thumbnail retrieval'}; its map took "
-        f"{build_s:.1f} s to build); wall s / query: the whole call over the queries. "
+        f"{structure_note}); wall s / query: the whole call over the queries. "
+        f"Refinement renders: {feature.render_mode} (the scene was trained with "
+        f"{model.render_mode}); max_distortion {cfg.max_distortion:g}. "
         f"Localization settings changed: {', '.join(args.localize_set) or 'none'}; "
         "ok: queries whose status is ok (the others: not_converged / stalled / diverged, "
         "per query with the confidence in the JSON).\n\n"
@@ -373,6 +397,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         "training": training,
         "localize_profile": "cpu",
         "localize_config": dataclasses.asdict(cfg),
+        "render_mode": feature.render_mode,
+        "trained_render_mode": model.render_mode,
         "command": ["python", "benchmarks/localization.py", *sys.argv[1:]],
         "quick": args.quick,
         "threads": threads,
@@ -430,9 +456,17 @@ def main() -> int:
         metavar="KEY=VALUE",
         help="localization config override (of the cpu profile), e.g. search=true",
     )
+    ap.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help=f"comma-separated rows to run besides retrieval (default all: {','.join(METHODS)})",
+    )
     ap.add_argument("--quick", action="store_true", help="a tiny training run, for a smoke test")
     ap.add_argument("--_train", default=None, metavar="RUN", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    unknown = set(args.methods.split(",")) - set(METHODS)
+    if unknown:
+        ap.error(f"--methods: unknown {sorted(unknown)}; choose from {','.join(METHODS)}")
     if args._train:
         _set_threads(args.threads)
         rec = train_child(

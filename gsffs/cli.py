@@ -838,7 +838,8 @@ def query_labels_cmd(args: argparse.Namespace) -> int:
     for i in queries:
         path = Path(args.out) / f"{stems[scene.names[i]]}.labels.safetensors"
         image, cam = scene.load_image(i), scene.cameras[i]
-        q = query_labels(model.encoders, image, cam, scene.names[i], list(model.levels))
+        mask = scene.load_mask(i) if scene.has_masks else None  # masked pixels: IGNORE_LABEL
+        q = query_labels(model.encoders, image, cam, scene.names[i], list(model.levels), mask)
         save_query_labels(path, q)
     print(f"wrote the label maps of {len(queries)} queries to {args.out}")
     return 0

@@ -99,10 +99,15 @@ class ClientNets:
     path: Path  # the cached file
 
     def labels(
-        self, image: np.ndarray, camera: PinholeCamera | None = None, name: str | None = None
+        self,
+        image: np.ndarray,
+        camera: PinholeCamera | None = None,
+        name: str | None = None,
+        mask: np.ndarray | None = None,
     ) -> QueryLabels:
-        """The label maps of ``image`` ([H, W, 3] float in [0, 1], working resolution)."""
-        return query_labels(self.encoders, image, camera, name, self.levels)
+        """The label maps of ``image`` ([H, W, 3] float in [0, 1], working resolution);
+        ``mask`` [H, W] (True = use) marks the pixels to leave out (sky, passers-by)."""
+        return query_labels(self.encoders, image, camera, name, self.levels, mask)
 
 
 def _known_wire_version(version: int) -> str | None:
@@ -315,12 +320,14 @@ class ServiceClient:
         camera: PinholeCamera,
         name: str | None = None,
         initial_poses: list[np.ndarray] | None = None,
+        mask: np.ndarray | None = None,
     ) -> LocalizeAnswer:
         """Label maps of ``image`` (working resolution, [H, W, 3] in [0, 1]) computed here,
-        sent, the pose answered. If the scene's nets changed on the server (409), they are
-        downloaded again and the labels recomputed, once."""
+        sent, the pose answered; ``mask`` [H, W] (True = use) leaves pixels out. If the
+        scene's nets changed on the server (409), they are downloaded again and the labels
+        recomputed, once."""
         for again in (False, True):
-            q = self.nets(refresh=again).labels(image, camera, name)
+            q = self.nets(refresh=again).labels(image, camera, name, mask)
             try:
                 return self.localize_labels(q, camera, initial_poses)
             except ServiceError as exc:
@@ -391,7 +398,9 @@ def localize_images(
     def one(i: int) -> tuple[str, LocalizeAnswer]:
         name = scene.names[i]
         starts = [init_poses[name]] if init_poses is not None else None
-        return name, client.localize_image(scene.load_image(i), scene.cameras[i], name, starts)
+        mask = scene.load_mask(i) if scene.has_masks else None
+        image, camera = scene.load_image(i), scene.cameras[i]
+        return name, client.localize_image(image, camera, name, starts, mask)
 
     with ThreadPoolExecutor(max(1, jobs)) as pool:
         futures = [pool.submit(one, i) for i in indices]

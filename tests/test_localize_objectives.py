@@ -69,3 +69,61 @@ def test_agreement_counts_uncovered_pixels_as_unexplained():
     f3d = torch.nn.functional.normalize(out.render, dim=-1)
     cos = feature_agreement(geometry, one_hot, f3d.permute(2, 0, 1), camera)(w2c)
     assert abs(cos - float((out.alpha > 0.5).float().mean())) < 1e-5
+
+
+def test_objectives_render_in_the_given_mode_and_drop_distorted_pixels():
+    """A GoF-trained scene is refined with GoF renders; with ``max_distortion`` the pixels
+    where the render blends surfaces at different depths (high distortion) are left out."""
+    from gsffs.localize.objectives import feature_objective
+
+    geometry, one_hot, camera = _two_label_scene()
+    w2c = torch.eye(4)
+    target = torch.nn.functional.normalize(torch.rand(3, 12, 16), dim=0)
+
+    def by_hand(mode: str, max_distortion: float = 0.0) -> torch.Tensor:
+        out = rasterize(*geometry, one_hot, w2c, camera, mode=mode)
+        valid = out.alpha > 0.5
+        if max_distortion:
+            valid &= out.extras["distortion"] <= max_distortion
+        f3d = torch.nn.functional.normalize(out.render, dim=-1)
+        return ((f3d - target.permute(1, 2, 0)) ** 2).sum(-1)[valid].mean()
+
+    ewa = feature_objective(geometry, one_hot, target, camera)(w2c)
+    gof = feature_objective(geometry, one_hot, target, camera, mode="gof")(w2c)
+    assert torch.allclose(ewa, by_hand("ewa"), atol=1e-6)
+    assert torch.allclose(gof, by_hand("gof"), atol=1e-6)
+    assert abs(float(ewa - gof)) > 1e-4  # the modes do render differently
+    dist = rasterize(*geometry, one_hot, w2c, camera, mode="gof").extras["distortion"]
+    covered = rasterize(*geometry, one_hot, w2c, camera, mode="gof").alpha > 0.5
+    cut = float(dist[covered].median())  # about half the covered pixels are dropped
+    masked = feature_objective(geometry, one_hot, target, camera, mode="gof", max_distortion=cut)
+    assert torch.allclose(masked(w2c), by_hand("gof", cut), atol=1e-6)
+    assert abs(float(masked(w2c) - gof)) > 1e-4
+    # the EWA render has no distortion map: the threshold changes nothing there
+    same = feature_objective(geometry, one_hot, target, camera, max_distortion=cut)(w2c)
+    assert torch.allclose(same, ewa)
+
+
+def test_a_masked_query_label_is_left_out_of_the_objective():
+    """A client marks the pixels it masked with IGNORE_LABEL: the objective and the
+    agreement are the ones of the user mask over the same pixels."""
+    from gsffs.localize.query import IGNORE_LABEL
+
+    geometry, one_hot, camera = _two_label_scene()
+    w2c = torch.eye(4)
+    labels2d = torch.zeros(12, 16, dtype=torch.int64)
+    labels2d[:, 8:] = 1
+    masked = labels2d.clone()
+    masked[:, 10:] = IGNORE_LABEL
+    keep = masked >= 0
+    for build in (label_objective, label_agreement):
+        got = build(geometry, one_hot, masked, camera)(w2c)
+        want = build(geometry, one_hot, labels2d, camera, mask=keep)(w2c)
+        assert abs(float(got) - float(want)) < 1e-6, build.__name__
+    assert (
+        abs(
+            float(label_objective(geometry, one_hot, masked, camera)(w2c))
+            - float(label_objective(geometry, one_hot, labels2d, camera)(w2c))
+        )
+        > 1e-4
+    )

@@ -32,14 +32,19 @@ from gsffs.train.trainer import Trainer
 
 @pytest.fixture(scope="module", autouse=True)
 def one_numba_thread():
-    """One numba thread for this module, so its training run is the same on any core count
-    (the parallel kernels split work by thread count)."""
+    """One numba and one torch thread for this module, so its training run and refinements
+    are the same on any core count and under any load (the parallel kernels split work by
+    thread count, torch's reductions round by it, and a job without a thread count follows
+    the free cores: gsffs.threads.adapt_threads)."""
     import numba
+    import torch
 
-    saved = numba.get_num_threads()
+    saved = numba.get_num_threads(), torch.get_num_threads()
     numba.set_num_threads(1)
+    torch.set_num_threads(1)
     yield
-    numba.set_num_threads(saved)
+    numba.set_num_threads(saved[0])
+    torch.set_num_threads(saved[1])
 
 
 @pytest.fixture(scope="module")
@@ -278,3 +283,79 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
     assert np.isfinite(best.w2c).all() and best.levels[-1]["steps"] > 0
     with pytest.raises(InputError, match="private levels must be among"):
         export_private(model, tmp_path / "x.safetensors", levels=["middle"])
+
+
+def test_a_scene_s_masks_leave_their_pixels_out_of_every_level(trained, tmp_path):
+    """Where the scene provides masks (sky, passers-by), each level's objective counts only
+    the pixels the query's mask keeps (the coarse level on its area-averaged grid), and in
+    privacy mode the client's label maps mark the others as ignored."""
+    import torch
+    from PIL import Image
+
+    from gsffs.localize.objectives import feature_objective
+    from gsffs.localize.query import IGNORE_LABEL, level_mask, query_labels
+
+    scene, model, private = trained
+    mask_paths = []
+    for i, cam in enumerate(scene.cameras):
+        m = np.ones((cam.height, cam.width), np.uint8) * 255
+        m[:, 2 * cam.width // 3 :] = 0  # the right third: "a passer-by"
+        mask_paths.append(tmp_path / f"{i}.png")
+        Image.fromarray(m).save(mask_paths[-1])
+    masked = dataclasses.replace(scene, mask_paths=mask_paths)
+    cfg = LOCALIZE_PROFILES["cpu"]
+    i = scene.split("query")[0]
+    image, w2c = scene.load_image(i), torch.as_tensor(scene.w2c[i], dtype=torch.float32)
+    keep = masked.load_mask(i)
+    loc = Localizer(model, masked, "feature", cfg, n_threads=1)
+    plain = Localizer(model, scene, "feature", cfg, n_threads=1)
+    with torch.no_grad():
+        enc = model.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
+    for level, unmasked in zip(
+        loc.levels(i, image, scene.w2c[i]), plain.levels(i, image, scene.w2c[i]), strict=True
+    ):
+        cam = scene.cameras[i]
+        if level.name == "coarse":
+            cam = cam.at_stride(model.encoders.coarse_stride)
+        grid = torch.from_numpy(level_mask(keep, (cam.height, cam.width)))
+        assert 0 < int(grid.sum()) < grid.numel()
+        want = feature_objective(
+            model.splats(), model.level_channels(level.name), enc[level.name][0], cam,
+            cfg.min_alpha, grid, n_threads=1, mode=model.render_mode,
+        )(w2c)  # fmt: skip
+        assert torch.allclose(level.objective(w2c), want, atol=1e-6), level.name
+        assert abs(float(level.objective(w2c) - unmasked.objective(w2c))) > 1e-6
+    priv = Localizer(private, masked, "privacy", cfg, n_threads=1)
+    assert [lv.name for lv in priv.levels(i, image, scene.w2c[i])] == private.levels
+    q = query_labels(private.encoders, image, levels=private.levels, mask=keep)
+    for m in q.labels.values():
+        np.testing.assert_array_equal(m < 0, ~level_mask(keep, m.shape))
+        assert (m[m < 0] == IGNORE_LABEL).all()
+
+
+def test_refinement_renders_in_the_scene_s_own_mode(trained):
+    """A scene is refined with the rasterizer mode it was trained with (the private file
+    records it), unless the config names another."""
+    import torch
+
+    from gsffs.localize.objectives import feature_objective
+
+    scene, model, private = trained
+    assert private.render_mode == model.render_mode
+    cfg = LOCALIZE_PROFILES["cpu"]
+    assert Localizer(model, scene, "feature", cfg).render_mode == model.render_mode
+    assert Localizer(private, scene, "privacy", cfg).render_mode == model.render_mode
+    other = "gof" if model.render_mode == "ewa" else "ewa"
+    loc = Localizer(model, scene, "feature", dataclasses.replace(cfg, render_mode=other))
+    i = scene.split("query")[0]
+    image, w2c = scene.load_image(i), torch.as_tensor(scene.w2c[i], dtype=torch.float32)
+    fine = loc.levels(i, image, scene.w2c[i])[-1]
+    with torch.no_grad():
+        f2d = model.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])["fine"][0]
+    args = (model.splats(), model.level_channels("fine"), f2d, scene.cameras[i])
+    assert torch.allclose(fine.objective(w2c), feature_objective(*args, mode=other)(w2c))
+    assert not torch.allclose(
+        fine.objective(w2c), feature_objective(*args, mode=model.render_mode)(w2c)
+    )
+    with pytest.raises(InputError, match="render_mode must be one of"):
+        Localizer(model, scene, "feature", dataclasses.replace(cfg, render_mode="splat"))

@@ -216,3 +216,21 @@ def test_the_probe_overrules_a_convergence_test_that_fired_off_the_minimum():
     assert res.levels[0].get("resumed") and res.levels[0]["steps"] <= 60
     assert res.status == "ok", (res.status, res.probe)
     assert rotation_error_deg(res.w2c, TARGET) < 0.05
+
+
+def test_flatness_is_the_curvature_not_the_lower_probe():
+    """An estimate a hair to one side of a sharp minimum (one probe level with it within
+    float noise, the other far above) is a determined minimum; flat means both probes
+    barely rise."""
+    from gsffs.localize.refine import MIN_TOLERANCE, Probe, probe_minimum
+
+    sharp = [0.05] * 5
+    beside = Probe(1.0, sharp + [-0.5 * MIN_TOLERANCE], 13, sharp + [0.02])
+    assert beside.minimum and beside.status() == "ok"
+    flat = Probe(1.0, sharp + [0.1 * FLAT_RISE], 13, sharp + [0.2 * FLAT_RISE])
+    assert flat.status() == "not_converged: flat"
+    # probe_minimum's curvature: the mean rise of both probes, at least the lower one's
+    target = torch.as_tensor(TARGET, dtype=torch.float32)
+    probe = probe_minimum(bowl(), target, torch.ones(6) * 0.01)
+    assert all(c >= r - 1e-9 for c, r in zip(probe.curvatures, probe.rises, strict=True))
+    assert probe.sharpness == min(probe.curvatures) > FLAT_RISE

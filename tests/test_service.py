@@ -69,7 +69,9 @@ def test_wire_round_trips_and_the_client_needs_no_ray():
     import subprocess
     import sys
 
+    from gsffs.localize.query import IGNORE_LABEL as QUERY_IGNORE_LABEL
     from gsffs.service.wire import (
+        IGNORE_LABEL,
         WireError,
         decode_label_map,
         encode_label_map,
@@ -83,6 +85,11 @@ def test_wire_round_trips_and_the_client_needs_no_ray():
         np.testing.assert_array_equal(decode_label_map(encode_label_map(m, k), k, (5, 7), "f"), m)
         with pytest.raises(WireError, match="expected 6x5"):
             decode_label_map(encode_label_map(m, k), k, (5, 6), "f")
+        m[1, 2:5] = IGNORE_LABEL  # pixels the client masked travel as such
+        np.testing.assert_array_equal(decode_label_map(encode_label_map(m, k), k, (5, 7), "f"), m)
+        with pytest.raises(WireError, match="marks a masked pixel"):
+            decode_label_map(encode_label_map(m, k + 1), k, (5, 7), "f")  # k + 1 > k
+    assert IGNORE_LABEL == QUERY_IGNORE_LABEL
     w2c = perturb_pose(np.eye(4), 30.0, 1.0, seed=1)
     np.testing.assert_allclose(pose_from_hloc(pose_to_hloc(w2c), "p"), w2c, atol=1e-12)
     code = (

@@ -141,3 +141,33 @@ def test_every_ablation_switch_trains(scene_and_geometry, tmp_path, switch):
     assert set(trainer.features.triplanes) == set(levels)
     assert all(f"nce_{lv}" in last for lv in levels)
     assert (f"ce_{levels[0]}" in last) == switch.get("features.use_ce", True)
+
+
+def test_no_sopt_assigns_query_features_to_the_prototypes(scene_and_geometry, tmp_path):
+    """The No SOpt ablation (features.use_ce false) trains no segmentation head: the query
+    side labels each pixel with its nearest prototype (the argmax of the soft assignment),
+    the same prototypes the Gaussians' labels come from, in the full and the private file."""
+    from gsffs.localize.query import query_labels
+    from gsffs.model.encoders import PrototypeHead
+
+    scene, geo = scene_and_geometry
+    _from_geometry(geo, tmp_path / "run")
+    Trainer(scene, _cfg(GEOMETRY + 4, **{"features.use_ce": False}), tmp_path / "run").train(
+        resume=True, progress=False
+    )
+    model = load_model(tmp_path / "run")
+    export_private(model, tmp_path / "private.safetensors")
+    private = PrivateScene.load(tmp_path / "private.safetensors")
+    image = scene.load_image(0)
+    for nets in (model.encoders, private.encoders):
+        assert isinstance(nets.fine_head, PrototypeHead)
+        q = query_labels(nets, image)
+        with torch.no_grad():
+            enc = nets(torch.from_numpy(image).permute(2, 0, 1)[None])
+        for lv in ("coarse", "fine"):
+            protos = model.features.prototypes[lv].features
+            nearest = torch.einsum("dhw,kd->khw", enc[lv][0], protos).argmax(0)
+            assert (torch.from_numpy(q.labels[lv]) == nearest).all(), lv
+            assert len(set(q.labels[lv].ravel().tolist())) > 1  # not one class everywhere
+    report = audit_private_file(tmp_path / "private.safetensors")
+    assert report["ok"], report["problems"]

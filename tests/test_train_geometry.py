@@ -90,3 +90,36 @@ def test_persistent_nan_loss_stops_with_a_clear_message(synth_dir, tmp_path):
         while True:
             trainer.step()
     assert np.isfinite(trainer.model.means.detach().numpy()).all()  # skipped, never applied
+
+
+def test_the_depth_prior_is_a_joint_loss_term_and_needs_registered_depth(synth_dir, tmp_path):
+    """Paper: L = ... + 0.05 L_Depth in the joint phase; the geometry phase is photometric.
+    Depth from another sensor (registered=False, 7-Scenes' raw depth) is never compared
+    pixel by pixel."""
+    import dataclasses
+
+    from PIL import Image
+
+    from gsffs.data.scene import DepthSpec
+    from gsffs.render import rasterize
+
+    scene = load_scene(synth_dir)
+    paths = []
+    for i, cam in enumerate(scene.cameras):
+        paths.append(tmp_path / f"{i}_depth.png")
+        Image.fromarray(np.full((cam.height, cam.width), 3000, np.uint16)).save(paths[-1])
+    for registered in (True, False):
+        with_depth = dataclasses.replace(scene, depth=DepthSpec(paths, registered=registered))
+        trainer = Trainer(with_depth, _cfg(40), tmp_path / f"run_{registered}")
+        trainer.init_model()
+        assert trainer.depth_prior == registered
+        view = trainer.views(1)[0]
+        assert view.depth is not None
+        splats = load_like(trainer).splats()
+        colors = trainer.model.colors(torch.zeros(3)).detach()
+        out = rasterize(*splats, colors, view.w2c, view.camera)
+        last_geometry, first_joint = trainer.g.iterations - 1, trainer.g.iterations
+        _, geometry_terms, _ = trainer._geometry_losses(out, view, 0, last_geometry)
+        _, joint_terms, _ = trainer._geometry_losses(out, view, 0, first_joint)
+        assert "depth" not in geometry_terms
+        assert ("depth" in joint_terms) == registered

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from gsffs.configs import Profiles
 
 MODES = ("feature", "privacy", "photometric")
+RENDER_MODES = ("auto", "gof", "ewa")
 RETRIEVALS = ("auto", "encoder", "thumbnail", "labels")
 SEARCHES = ("off", "fallback", "always")
 
@@ -30,6 +31,12 @@ class LocalizeConfig:
     photometric_steps: int = 150
     photometric_lr: float = 0.2
     min_alpha: float = 0.5
+    # The rasterizer mode of every refinement render: "auto" = the scene's own (a GoF-trained
+    # scene renders with GoF's ray-Gaussian evaluation, as in training), or "gof" / "ewa".
+    render_mode: str = "auto"
+    # GoF mode: pixels whose rendered depth distortion exceeds this are left out (the paper's
+    # mask); 0 = none. In GoF's NDC-depth units, normalised by alpha^2 (render.output).
+    max_distortion: float = 0.0
     patience: int = 40
     top_k: int = 1  # retrieved starts; the lowest final loss wins
     optimizer: str = "adam"  # "adam" (the paper) | "lbfgs" (steps = iterations; see refine)

@@ -1,9 +1,13 @@
 """Refinement objectives: functions of a world-to-camera pose that render and compare.
 
 Each builder fixes what does not depend on the pose (the splats, their channels, the
-query's maps) and returns ``objective(w2c) -> loss``. Pixels count where the render is
-opaque enough (alpha above ``min_alpha``) and, for the GoF mode, where the distortion is
-below ``max_distortion``; ``mask`` (True = use) removes sky / user-masked pixels.
+query's maps, the rasterizer ``mode``: a scene renders as it was trained, "gof" or "ewa")
+and returns ``objective(w2c) -> loss``. Pixels count where the render is opaque enough
+(alpha above ``min_alpha``), where ``mask`` (True = use; sky, dynamic objects) keeps them
+and, in the GoF mode with ``max_distortion`` > 0, where the render's depth distortion is at
+most that: the paper masks rendered areas of high distortion (several surfaces blended
+into one pixel, e.g. at occluding edges and in floaters), where the blended channels
+describe no single surface of the query.
 """
 
 from __future__ import annotations
@@ -18,10 +22,29 @@ from gsffs.model.scene_file import Splats
 from gsffs.render import rasterize
 
 
-def _valid(out, min_alpha: float, mask: torch.Tensor | None) -> torch.Tensor:
+def _label_target(
+    labels2d: torch.Tensor, mask: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The query's labels as gather indices, and the mask without its ignored pixels
+    (label < 0: masked by the client, query.IGNORE_LABEL)."""
+    ignored = labels2d < 0
+    if bool(ignored.any()):
+        mask = ~ignored if mask is None else mask & ~ignored
+    return labels2d.long().clamp(min=0), mask
+
+
+def _render(splats: Splats, channels, w2c, camera, mode: str, n_threads: int | None):
+    return rasterize(*splats, channels, w2c, camera, n_threads=n_threads, mode=mode)
+
+
+def _valid(
+    out, min_alpha: float, mask: torch.Tensor | None, max_distortion: float = 0.0
+) -> torch.Tensor:
     valid = out.alpha.detach() > min_alpha
     if mask is not None:
         valid &= mask
+    if max_distortion > 0 and "distortion" in out.extras:
+        valid &= out.extras["distortion"].detach() <= max_distortion
     return valid
 
 
@@ -33,6 +56,8 @@ def photometric_objective(
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
+    mode: str = "ewa",
+    max_distortion: float = 0.0,
 ) -> Objective:
     """The "Vanilla-GS" baseline: mean squared RGB difference to the query image [H, W, 3].
 
@@ -41,8 +66,8 @@ def photometric_objective(
     """
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(*splats, colors, w2c, camera, n_threads=n_threads)
-        valid = _valid(out, min_alpha, mask)
+        out = _render(splats, colors, w2c, camera, mode, n_threads)
+        valid = _valid(out, min_alpha, mask, max_distortion)
         if not valid.any():
             return out.render.sum() * float("nan")  # nothing rendered: report divergence
         return ((out.render - image) ** 2)[valid].mean()
@@ -58,6 +83,8 @@ def feature_objective(
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
+    mode: str = "ewa",
+    max_distortion: float = 0.0,
 ) -> Objective:
     """GSFFs-PR Feature: mean over valid pixels of ||F2D - F3D(P)||^2.
 
@@ -68,8 +95,8 @@ def feature_objective(
     target = f2d.permute(1, 2, 0).detach()
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(*splats, features, w2c, camera, n_threads=n_threads)
-        valid = _valid(out, min_alpha, mask)
+        out = _render(splats, features, w2c, camera, mode, n_threads)
+        valid = _valid(out, min_alpha, mask, max_distortion)
         if not valid.any():
             return out.render.sum() * float("nan")
         f3d = torch.nn.functional.normalize(out.render, dim=-1)
@@ -87,9 +114,12 @@ def label_objective(
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
     smoothing: float = 0.0,
+    mode: str = "ewa",
+    max_distortion: float = 0.0,
 ) -> Objective:
     """GSFFs-PR Privacy: CE(S2D, S3D(P)) with S3D the alpha-blended one-hot labels [N, K] and
-    S2D the query's label map [h, w] (argmax of the segmentation head: all a client sends).
+    S2D the query's label map [h, w] (argmax of the segmentation head: all a client sends;
+    a negative label marks a pixel the client masked).
 
     ``smoothing`` = eps mixes the rendered label distribution with the uniform one before the
     log: -log((1 - eps) S3D[k] + eps / K). Plain CE (eps = 0) weighs a pixel by 1 / S3D[k], so
@@ -97,12 +127,13 @@ def label_objective(
     fall elsewhere) dominate the gradient; the mixture bounds that weight by K / eps, and a
     pixel the render does not support at all adds a constant.
     """
-    target = labels2d.long()[..., None]
+    target, mask = _label_target(labels2d, mask)
+    target = target[..., None]
     k = one_hot.shape[1]
 
     def objective(w2c: torch.Tensor) -> torch.Tensor:
-        out = rasterize(*splats, one_hot, w2c, camera, n_threads=n_threads)
-        valid = _valid(out, min_alpha, mask)
+        out = _render(splats, one_hot, w2c, camera, mode, n_threads)
+        valid = _valid(out, min_alpha, mask, max_distortion)
         if not valid.any():
             return out.render.sum() * float("nan")
         # S3D[k] at the query's label only: one [H, W] division instead of [H, W, K]
@@ -122,6 +153,8 @@ def _agreement(
     mask: torch.Tensor | None,
     n_threads: int | None,
     score: Callable[[torch.Tensor], torch.Tensor],
+    mode: str,
+    max_distortion: float,
 ) -> Callable[[torch.Tensor], float]:
     """``agreement(w2c)``: ``score`` of the render [H, W, C] per pixel, averaged over the
     query's pixels (``mask`` aside) with 0 where the render covers no more than
@@ -129,9 +162,9 @@ def _agreement(
 
     def agreement(w2c: torch.Tensor) -> float:
         with torch.no_grad():
-            out = rasterize(*splats, channels, w2c, camera, n_threads=n_threads)
+            out = _render(splats, channels, w2c, camera, mode, n_threads)
         per_pixel = score(out.render)
-        per_pixel = torch.where(_valid(out, min_alpha, mask), per_pixel, 0.0)
+        per_pixel = torch.where(_valid(out, min_alpha, mask, max_distortion), per_pixel, 0.0)
         return float(per_pixel.sum() / (mask.sum() if mask is not None else per_pixel.numel()))
 
     return agreement
@@ -145,18 +178,22 @@ def label_agreement(
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
+    mode: str = "ewa",
+    max_distortion: float = 0.0,
 ) -> Callable[[torch.Tensor], float]:
     """``agreement(w2c)``: the share of the query's pixels whose label the render's argmax
     repeats where it covers them (alpha above ``min_alpha``; an uncovered pixel disagrees):
     the privacy mode's confidence, an inlier ratio in [0, 1] that does not depend on the
     smoothing or the number of classes as the CE does. Query pixels no pose can explain
     (a background the scene has no Gaussians for) bound it below 1 at the true pose."""
-    target = labels2d.long()
+    target, mask = _label_target(labels2d, mask)
 
     def hits(render: torch.Tensor) -> torch.Tensor:
         return (render.argmax(-1) == target).float()
 
-    return _agreement(splats, one_hot, camera, min_alpha, mask, n_threads, hits)
+    return _agreement(
+        splats, one_hot, camera, min_alpha, mask, n_threads, hits, mode, max_distortion
+    )
 
 
 def feature_agreement(
@@ -167,6 +204,8 @@ def feature_agreement(
     min_alpha: float = 0.5,
     mask: torch.Tensor | None = None,
     n_threads: int | None = None,
+    mode: str = "ewa",
+    max_distortion: float = 0.0,
 ) -> Callable[[torch.Tensor], float]:
     """``agreement(w2c)``: the cosine similarity of rendered and query features, averaged
     over the query's pixels with 0 where the render does not cover them (alpha at most
@@ -177,4 +216,6 @@ def feature_agreement(
     def cosine(render: torch.Tensor) -> torch.Tensor:
         return (torch.nn.functional.normalize(render, dim=-1) * target).sum(-1)
 
-    return _agreement(splats, features, camera, min_alpha, mask, n_threads, cosine)
+    return _agreement(
+        splats, features, camera, min_alpha, mask, n_threads, cosine, mode, max_distortion
+    )

@@ -20,7 +20,7 @@ from gsffs.data import Scene
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 from gsffs.geometry.conventions import camera_center
-from gsffs.localize.config import MODES, RETRIEVALS, SEARCHES, LocalizeConfig
+from gsffs.localize.config import MODES, RENDER_MODES, RETRIEVALS, SEARCHES, LocalizeConfig
 from gsffs.localize.objectives import (
     feature_agreement,
     feature_objective,
@@ -28,7 +28,7 @@ from gsffs.localize.objectives import (
     label_objective,
     photometric_objective,
 )
-from gsffs.localize.query import QueryLabels, query_labels
+from gsffs.localize.query import QueryLabels, level_mask, query_labels
 from gsffs.localize.refine import (
     OPTIMIZERS,
     Level,
@@ -95,6 +95,9 @@ class Localizer:
         # in feature mode, one-hot labels in privacy mode; photometric colours depend on the
         # start and are evaluated per query).
         self.splats = model.splats()
+        if cfg.render_mode not in RENDER_MODES:
+            raise InputError(f"render_mode must be one of {RENDER_MODES}, got {cfg.render_mode!r}")
+        self.render_mode = model.render_mode if cfg.render_mode == "auto" else cfg.render_mode
         self.channels = (
             {} if mode == "photometric" else {lv: model.level_channels(lv) for lv in model.levels}
         )
@@ -123,14 +126,16 @@ class Localizer:
             raise InputError(f"retrieval must be one of {RETRIEVALS}, got {kind!r}")
         return kind
 
-    def _descriptor(self, image: np.ndarray) -> np.ndarray:
+    def _descriptor(self, image: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """The retrieval descriptor of an image; ``mask`` (True = use) leaves pixels out of a
+        label descriptor (the other kinds describe the whole image)."""
         kind = self._retrieval_kind()
         if kind == "thumbnail":
             return thumbnail_descriptor(image)
         if self.encoders is None:
             raise InputError(f"retrieval {kind!r} needs a model with encoders")
         if kind == "labels":
-            q = query_labels(self.encoders, image, levels=list(self.channels))
+            q = query_labels(self.encoders, image, levels=list(self.channels), mask=mask)
             return self._label_descriptor(q)
         with torch.no_grad():
             enc = self.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
@@ -151,7 +156,14 @@ class Localizer:
             cam = cam.at_stride(self.encoders.coarse_stride)
         w2c = torch.as_tensor(self.views.w2c[j], dtype=torch.float32)
         with torch.no_grad():
-            out = rasterize(*self.splats, self.channels[level], w2c, cam, n_threads=self.n_threads)
+            out = rasterize(
+                *self.splats,
+                self.channels[level],
+                w2c,
+                cam,
+                n_threads=self.n_threads,
+                mode=self.render_mode,
+            )
         labels = out.render.argmax(-1)
         labels[out.alpha < self.cfg.min_alpha] = -1
         return labels.numpy()
@@ -169,9 +181,9 @@ class Localizer:
             self._db = np.stack(rows)
         return self._db
 
-    def retrieve(self, image: np.ndarray, k: int) -> list[int]:
+    def retrieve(self, image: np.ndarray, k: int, mask: np.ndarray | None = None) -> list[int]:
         """The k mapping views (indices into ``self.views``) most similar to ``image``."""
-        return self.nearest_views(self._descriptor(image), k)
+        return self.nearest_views(self._descriptor(image, mask), k)
 
     def retrieve_labels(self, q: QueryLabels, k: int) -> list[int]:
         """Like :meth:`retrieve`, from the label maps a client sent (privacy mode)."""
@@ -183,9 +195,23 @@ class Localizer:
         return [int(j) for j in top_k(desc[None], self._database(), k)[0]]
 
     # ---- refinement -----------------------------------------------------------------------
+    def _rendering(self) -> dict:
+        """How every objective renders and which pixels it drops, beside ``min_alpha``."""
+        return dict(
+            n_threads=self.n_threads,
+            mode=self.render_mode,
+            max_distortion=self.cfg.max_distortion,
+        )
+
+    def query_mask(self, i: int) -> np.ndarray | None:
+        """Query i's mask [H, W] (True = use) where the scene provides masks, else None."""
+        scene = self._scene()
+        return scene.load_mask(i) if scene.has_masks else None
+
     def levels(self, i: int, image: np.ndarray, init_w2c: np.ndarray) -> list[Level]:
         cfg, cam = self.cfg, self._scene().cameras[i]
         img_t = torch.from_numpy(image)
+        mask = self.query_mask(i)
         if self.mode == "photometric":
             center = torch.as_tensor(camera_center(init_w2c), dtype=torch.float32)
             obj = photometric_objective(
@@ -194,7 +220,8 @@ class Localizer:
                 img_t,
                 cam,
                 cfg.min_alpha,
-                n_threads=self.n_threads,
+                None if mask is None else torch.from_numpy(mask),
+                **self._rendering(),
             )
             return [
                 Level(
@@ -206,7 +233,7 @@ class Localizer:
                 )
             ]
         if self.mode == "privacy":
-            q = query_labels(self.encoders, image, levels=list(self.channels))
+            q = query_labels(self.encoders, image, levels=list(self.channels), mask=mask)
             return self.label_levels(q, cam)
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
@@ -217,9 +244,14 @@ class Localizer:
             if lv not in self.channels:
                 continue
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
+            level_mask_t = None
+            if mask is not None:
+                level_mask_t = torch.from_numpy(
+                    level_mask(mask, (level_cam.height, level_cam.width))
+                )
             args = (self.splats, self.channels[lv], enc[lv][0], level_cam, cfg.min_alpha)
-            obj = feature_objective(*args, n_threads=self.n_threads)
-            agree = feature_agreement(*args, n_threads=self.n_threads)
+            obj = feature_objective(*args, level_mask_t, **self._rendering())
+            agree = feature_agreement(*args, level_mask_t, **self._rendering())
             n_steps, lr, tolerance = steps[lv]
             out.append(Level(lv, obj, n_steps, lr, agree, tolerance))
         return out
@@ -253,8 +285,8 @@ class Localizer:
                     f"{(level_cam.height, level_cam.width)} for this camera"
                 )
             args = (self.splats, self.channels[lv], labels2d, level_cam, cfg.min_alpha)
-            obj = label_objective(*args, n_threads=self.n_threads, smoothing=cfg.label_smoothing)
-            agree = label_agreement(*args, n_threads=self.n_threads)
+            obj = label_objective(*args, smoothing=cfg.label_smoothing, **self._rendering())
+            agree = label_agreement(*args, **self._rendering())
             n_steps, lr, tolerance = steps[lv]
             out.append(Level(lv, obj, n_steps, lr, agree, tolerance))
         return out
@@ -442,7 +474,8 @@ def initial_poses(
                 raise InputError(f"the pairs file has no database image for query {name!r}")
             starts[i] = [scene.w2c[scene.index(n)] for n in pairs[name][:k]]
         else:
-            starts[i] = [localizer.views.w2c[j] for j in localizer.retrieve(scene.load_image(i), k)]
+            image, mask = scene.load_image(i), localizer.query_mask(i)
+            starts[i] = [localizer.views.w2c[j] for j in localizer.retrieve(image, k, mask)]
     return starts
 
 

@@ -27,13 +27,15 @@ from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.encoders import FeatureEncoders
 
 LABELS_KIND = "gsffs.query_labels"
+# The label of a pixel the client masked (sky, a passer-by): localization leaves it out.
+IGNORE_LABEL = -1
 
 
 @dataclass
 class QueryLabels:
     """Per level, the [h, w] label map of one query (coarse at the encoder's stride)."""
 
-    labels: dict[str, np.ndarray]  # level -> [h, w] int64 in [0, num_classes)
+    labels: dict[str, np.ndarray]  # level -> [h, w] int64 in [0, num_classes), or IGNORE_LABEL
     width: int  # the image the maps were computed from
     height: int
     num_classes: int
@@ -47,10 +49,12 @@ def query_labels(
     camera: PinholeCamera | None = None,
     name: str | None = None,
     levels: Sequence[str] | None = None,
+    mask: np.ndarray | None = None,
 ) -> QueryLabels:
     """The label maps of ``image`` ([H, W, 3] float in [0, 1]) under the scene's nets, with
     the image's intrinsics and name where given (they travel with the maps); of ``levels``
-    only where given (a private scene's levels: a client sends no map the scene cannot use)."""
+    only where given (a private scene's levels: a client sends no map the scene cannot use).
+    ``mask`` [H, W] bool (True = use): elsewhere the maps hold ``IGNORE_LABEL``."""
     if camera is not None and (camera.width, camera.height) != image.shape[1::-1]:
         raise InputError(
             f"the image is {image.shape[1]}x{image.shape[0]}, its camera "
@@ -66,6 +70,11 @@ def query_labels(
     }
     if not maps:
         raise InputError(f"the nets have none of the levels {list(levels or [])}")
+    if mask is not None:
+        if mask.shape != (h, w):
+            raise InputError(f"the mask is {mask.shape[1]}x{mask.shape[0]}, the image {w}x{h}")
+        for m in maps.values():
+            m[~level_mask(mask, m.shape)] = IGNORE_LABEL
     k = int(next(v for key, v in out.items() if key.endswith("_logits")).shape[1])
     return QueryLabels(maps, w, h, k, camera, name)
 
@@ -106,8 +115,11 @@ def load_query_labels(path: str | Path) -> QueryLabels:
         m = tensors.get(f"labels.{lv}")
         if m is None or m.dim() != 2 or m.is_floating_point():
             raise InputError(f"tensor 'labels.{lv}' must be a 2D integer map", path)
-        if m.numel() and (int(m.min()) < 0 or int(m.max()) >= k):
-            raise InputError(f"tensor 'labels.{lv}' holds labels outside [0, {k})", path)
+        if m.numel() and (int(m.min()) < IGNORE_LABEL or int(m.max()) >= k):
+            raise InputError(
+                f"tensor 'labels.{lv}' holds labels outside [0, {k}) (or {IGNORE_LABEL}: masked)",
+                path,
+            )
         labels[lv] = m.numpy().astype(np.int64)
     extra = set(tensors) - {f"labels.{lv}" for lv in levels}
     if extra:
@@ -124,6 +136,15 @@ def load_query_labels(path: str | Path) -> QueryLabels:
     if name is not None and (not isinstance(name, str) or not name):
         raise InputError("metadata 'name' must be a non-empty string", path)
     return QueryLabels(labels, w, h, k, camera, name)
+
+
+def level_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A [H, W] bool mask (True = use) on a level's [h, w] grid: a cell is used where most of
+    the pixels it covers are (area average; the coarse grid at the encoder's stride)."""
+    if tuple(mask.shape) == tuple(shape):
+        return np.asarray(mask, dtype=bool)
+    t = torch.from_numpy(np.asarray(mask, dtype=np.float32))[None, None]
+    return (torch.nn.functional.interpolate(t, size=shape, mode="area")[0, 0] > 0.5).numpy()
 
 
 def camera_from_dict(d: object, path: str | Path | None = None) -> PinholeCamera:

@@ -26,9 +26,11 @@ optimum does not fall either), so the last level's objective is probed around th
 (:func:`probe_minimum`): one step of ``PROBE_STEP`` units (1.15 deg, 2 % of the scene
 distance) both ways along each of the six twist axes, forward renders only. If a probe is
 lower than the estimate, the refinement stopped on a slope ("not_converged: not a minimum");
-if along some axis the loss rises by less than ``FLAT_RISE`` of itself, the objective does
-not determine the pose there ("not_converged: flat"), e.g. label maps that do not change
-over the object. A last level that stalled is probed too: stalling at a determined minimum
+if along some axis the loss curves up by less than ``FLAT_RISE`` of itself (the mean of the
+two probes' rises: a curvature, so that an estimate a little to one side of a sharp minimum,
+one probe barely above it and the other far, is not taken for a flat one), the objective
+does not determine the pose there ("not_converged: flat"), e.g. label maps that do not
+change over the object. A last level that stalled is probed too: stalling at a determined minimum
 is convergence ("ok"). The result's ``confidence`` is the last level's agreement at the
 estimate (the share of the query's label pixels the render repeats, or the feature cosine
 averaged over the query with 0 where nothing is rendered); below ``min_confidence`` the
@@ -81,6 +83,9 @@ class Probe:
     # the estimate's, relative to |loss|
     rises: list[float]
     evaluations: int
+    # per twist axis: the mean of the two probes' rises (one probe's where the other saw
+    # nothing), relative to |loss|: how much the loss curves up there
+    curvatures: list[float] = field(default_factory=list)
 
     @property
     def minimum(self) -> bool:
@@ -89,8 +94,8 @@ class Probe:
 
     @property
     def sharpness(self) -> float:
-        """The rise along the least determined axis (relative to the loss)."""
-        return min(self.rises)
+        """The curvature along the least determined axis (relative to the loss)."""
+        return min(self.curvatures or self.rises)
 
     def status(self) -> str:
         if not self.minimum:
@@ -103,6 +108,7 @@ class Probe:
         return {
             "loss": self.loss,
             "rises": self.rises,
+            "curvatures": self.curvatures,
             "sharpness": self.sharpness,
             "minimum": self.minimum,
             "evaluations": self.evaluations,
@@ -411,17 +417,19 @@ def probe_minimum(
     base = torch.as_tensor(w2c, dtype=torch.float32)
     with torch.no_grad():
         loss = float(objective(base))
-        rises = []
+        rises, curvatures = [], []
         for axis in range(6):
-            lower = math.inf
+            values = []
             for sign in (1.0, -1.0):
                 xi = torch.zeros(6)
                 xi[axis] = sign * step
                 value = float(objective(left_update(xi, base, scale)))
                 if math.isfinite(value):  # e.g. a probe that sees no valid pixel
-                    lower = min(lower, value)
-            rises.append((lower - loss) / max(abs(loss), 1e-12))
-    return Probe(loss, rises, 13)
+                    values.append(value)
+            norm = max(abs(loss), 1e-12)
+            rises.append((min(values, default=math.inf) - loss) / norm)
+            curvatures.append((sum(values) / len(values) - loss) / norm if values else math.inf)
+    return Probe(loss, rises, 13, curvatures)
 
 
 def _inside(w2c: torch.Tensor, bounds: tuple[np.ndarray, np.ndarray]) -> bool:

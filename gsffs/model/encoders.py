@@ -322,6 +322,24 @@ class SegmentationHead(nn.Module):
         return self.net(features)
 
 
+class PrototypeHead(nn.Module):
+    """The "No SOpt" ablation's head (paper sec. 5.4: no segmentation loss in training; at
+    inference the features are assigned to the prototypes): logits = F2D . p_k, the cosine to
+    each of the K unit prototypes, whose argmax is the class of the soft assignment
+    softmax_k(F2D . p_k / tau) at any tau. The prototypes are a buffer the feature field
+    keeps equal to its own (``FeatureField.sync_prototype_heads``), saved with the nets."""
+
+    def __init__(self, in_dim: int = 16, num_classes: int = 34):
+        super().__init__()
+        self.register_buffer("prototypes", torch.zeros(num_classes, in_dim))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bdhw,kd->bkhw", features, self.prototypes)
+
+
+HEADS = ("learned", "prototypes")
+
+
 @dataclass
 class EncoderConfig:
     """JSON-able description of a ``FeatureEncoders`` (what ``from_tensors`` rebuilds from)."""
@@ -334,6 +352,9 @@ class EncoderConfig:
     conv_depths: tuple[int, int] = (1, 2)
     fine_width: int = 16
     head_hidden: int = 32
+    # "learned": SegmentationHead (trained by the CE loss); "prototypes": PrototypeHead (the
+    # No SOpt ablation, features.use_ce false)
+    head: str = "learned"
     dinov2_source: str | None = "facebook/dinov2-small"
     finetune_backbone: bool = False
     # Filled from the loaded model, so a saved model rebuilds without the original weights.
@@ -357,6 +378,8 @@ class EncoderConfig:
         cfg = cls(**d)
         if cfg.backbone not in ("conv", "dinov2"):
             raise InputError(f"backbone must be 'conv' or 'dinov2', not {cfg.backbone!r}")
+        if cfg.head not in HEADS:
+            raise InputError(f"head must be one of {HEADS}, not {cfg.head!r}")
         return cfg
 
 
@@ -393,8 +416,12 @@ class FeatureEncoders(nn.Module):
         self._config = config
         self.coarse = CoarseEncoder(backbone, config.dim, config.proj_dim)
         self.fine = FineEncoder(config.dim, config.fine_width)
-        self.coarse_head = SegmentationHead(config.dim, config.num_classes, config.head_hidden)
-        self.fine_head = SegmentationHead(config.dim, config.num_classes, config.head_hidden)
+        if config.head == "prototypes":
+            self.coarse_head: nn.Module = PrototypeHead(config.dim, config.num_classes)
+            self.fine_head: nn.Module = PrototypeHead(config.dim, config.num_classes)
+        else:
+            self.coarse_head = SegmentationHead(config.dim, config.num_classes, config.head_hidden)
+            self.fine_head = SegmentationHead(config.dim, config.num_classes, config.head_hidden)
         mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
         std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
         # Not persistent: constants, not model state.

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from gsffs.model.encoders import FeatureEncoders
+from gsffs.model.encoders import FeatureEncoders, PrototypeHead
 from gsffs.model.prototypes import Prototypes
 from gsffs.model.triplane import SceneBox, TriplaneField
 
@@ -75,6 +75,8 @@ class FeatureField(torch.nn.Module):
         res = {"coarse": cfg.coarse_resolution, "fine": cfg.fine_resolution}
         triplanes = {lv: TriplaneField(box, res[lv], cfg.dim, generator=g) for lv in cfg.levels}
         enc_opts = {"backbone": cfg.backbone, "dim": cfg.dim, "num_classes": cfg.num_classes}
+        if not cfg.use_ce:  # No SOpt: no head to train; queries are assigned to prototypes
+            enc_opts["head"] = "prototypes"
         if cfg.backbone == "dinov2":
             enc_opts["dinov2_source"] = cfg.dinov2_source
         # The encoders' layers initialise from torch's global generator: seed it here (and
@@ -89,7 +91,18 @@ class FeatureField(torch.nn.Module):
                 field_.prototypes[lv] = Prototypes.from_gaussians(
                     means.detach(), feats, cfg.num_classes, method=cfg.clustering, seed=seed
                 )
+        field_.sync_prototype_heads()
         return field_
+
+    @torch.no_grad()
+    def sync_prototype_heads(self) -> None:
+        """Prototype heads (No SOpt) take the current prototypes; learned heads are left as
+        they are. Called where the prototypes are read or saved, so that the query side
+        assigns 2D features to the prototypes the Gaussians' labels come from."""
+        for lv, protos in self.prototypes.items():
+            head = getattr(self.encoders, f"{lv}_head")
+            if isinstance(head, PrototypeHead):
+                head.prototypes.copy_(protos.features)
 
     def gaussian_features(self, level: str, means, scales, quats) -> torch.Tensor:
         mode = "kernel" if self.cfg.scale_aware else "center"
@@ -97,6 +110,7 @@ class FeatureField(torch.nn.Module):
 
     # ---- checkpoints ----------------------------------------------------------------------
     def tensors(self) -> dict[str, torch.Tensor]:
+        self.sync_prototype_heads()
         out: dict[str, torch.Tensor] = {}
         for lv, tp in self.triplanes.items():
             out.update(tp.tensors(prefix=f"triplane_{lv}."))

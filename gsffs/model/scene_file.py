@@ -82,6 +82,7 @@ PRIVATE_META_KEYS = (
     "num_gaussians",
     "downscale",
     "median_camera_distance",
+    "render_mode",
 )
 GEOMETRY_KEYS = ("geometry.means", "geometry.scales", "geometry.quats", "geometry.opacities")
 VIEW_KEYS = ("views.w2c", "views.intrinsics")  # the mapping cameras (MapViews)
@@ -235,6 +236,7 @@ class PrivateScene:
     path: Path
     downscale: float = 1.0
     views: MapViews | None = None  # the mapping cameras, where the file holds them
+    render_mode: str = "ewa"  # the rasterizer mode the geometry was trained with
 
     @classmethod
     def load(cls, path: str | Path) -> PrivateScene:
@@ -267,6 +269,8 @@ class PrivateScene:
             MapViews.from_tensors(tensors, meta["median_camera_distance"])
             if "views.w2c" in tensors
             else None,
+            # files written before the mode was recorded were localized with EWA
+            str(meta.get("render_mode", "ewa")),
         )
 
     @property
@@ -285,7 +289,12 @@ class PrivateScene:
     ) -> RenderOutput:
         """Alpha-blended one-hot labels S3D [H, W, K] at a pose (differentiable in the pose)."""
         return rasterize(
-            *self.splats(), self.level_channels(level), w2c, camera, n_threads=n_threads
+            *self.splats(),
+            self.level_channels(level),
+            w2c,
+            camera,
+            n_threads=n_threads,
+            mode=self.render_mode,
         )
 
     def render_rgb(self, *args, **kwargs):
@@ -353,6 +362,7 @@ def private_tensors(
     for lv in kept:
         labels = field.prototypes[lv].hard_labels(model.level_channels(lv))
         tensors[f"labels.{lv}"] = labels.to(torch.int32).contiguous()
+    field.sync_prototype_heads()  # No SOpt: the query side assigns to these prototypes
     tensors.update({f"encoders.{k}": v for k, v in field.encoders.tensors().items()})
     meta = {
         "kind": PRIVATE_KIND,
@@ -361,6 +371,7 @@ def private_tensors(
         "encoders": field.encoders.config,
         "num_gaussians": len(model.gaussians),
         "downscale": model.downscale,
+        "render_mode": model.render_mode,
     }  # no source path: a shared scene file should not tell where or by whom it was built
     if views is not None:
         tensors.update(views.tensors())
@@ -373,7 +384,8 @@ BYTE_CLASSES = {
     "geometry": "centers, scales, rotations, opacities of the Gaussians",
     "labels": "one integer label per Gaussian per level",
     "views": "poses and intrinsics of the mapping cameras",
-    "encoders": "weights of the query-side 2D encoders and segmentation heads",
+    "encoders": "weights of the query-side 2D encoders and segmentation heads (for a No SOpt "
+    "scene: the K unit prototypes per level its heads assign features to)",
 }
 
 
@@ -446,6 +458,7 @@ PRIVATE_META = (
     MetaSpec("encoders", "object"),
     MetaSpec("downscale", "number", required=False, rule=above(0)),
     MetaSpec("median_camera_distance", "number", required=False, rule=above(0)),
+    MetaSpec("render_mode", "str", required=False, rule=one_of("gof", "ewa")),
 )
 SCENE_META = (
     MetaSpec("kind", "str"),
@@ -478,6 +491,7 @@ ENCODER_RULES: dict[str, Rule] = {
     "conv_depths": each(at_least(0)),
     "fine_width": at_least(1),
     "head_hidden": at_least(1),
+    "head": one_of("learned", "prototypes"),
 }
 
 

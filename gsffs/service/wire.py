@@ -15,7 +15,8 @@ only: no Ray, no web framework, so a client installs neither).
 
 ``camera`` is pinhole at the scene's working resolution (native size / the bundle's
 ``downscale``), COLMAP pixel convention (the top-left pixel's center is (0.5, 0.5)). Each
-label map is a single-channel PNG of class indices (8-bit for K <= 256, else 16-bit): the
+label map is a single-channel PNG of class indices (8-bit for K < 256, else 16-bit; the value
+K marks a pixel the client masked, e.g. sky or a passer-by, which localization leaves out): the
 ``fine`` map is H x W, the ``coarse`` one ceil(H / s) x ceil(W / s) for the nets' coarse
 stride s. A colour image anywhere in a request is refused. Poses are world-to-camera in the
 hloc convention (the quaternion w first, OpenCV axes), as pose files.
@@ -55,6 +56,9 @@ import numpy as np
 from gsffs.errors import InputError
 from gsffs.geometry.camera import PinholeCamera
 
+# gsffs.localize.query.IGNORE_LABEL (a masked pixel), repeated: this module imports no torch.
+IGNORE_LABEL = -1
+
 WIRE_VERSION = 1
 BUNDLE_KIND = "gsffs.client_bundle"
 MAX_NAME_CHARS = 256
@@ -90,17 +94,21 @@ def bundle_digest(tensors: dict, meta: dict) -> str:
 
 
 def encode_label_map(labels: np.ndarray, num_classes: int) -> str:
-    """A [h, w] map of class indices as base64 PNG (8-bit for K <= 256, else 16-bit)."""
+    """A [h, w] map of class indices (``IGNORE_LABEL`` where masked) as base64 PNG (8-bit for
+    K < 256, else 16-bit), masked pixels as the value K."""
     from PIL import Image
 
     m = np.asarray(labels)
     if m.ndim != 2 or m.dtype.kind not in "iu":
         raise InputError(f"a label map must be a 2D integer array, got {m.dtype} {m.shape}")
-    if m.size and (int(m.min()) < 0 or int(m.max()) >= num_classes):
-        raise InputError(f"a label map holds labels outside [0, {num_classes})")
-    if num_classes > 65536:
+    if m.size and (int(m.min()) < IGNORE_LABEL or int(m.max()) >= num_classes):
+        raise InputError(
+            f"a label map holds labels outside [0, {num_classes}) (or {IGNORE_LABEL}: masked)"
+        )
+    if num_classes >= 65536:
         raise InputError(f"{num_classes} classes do not fit a 16-bit PNG")
-    dtype = np.uint8 if num_classes <= 256 else np.uint16
+    m = np.where(m == IGNORE_LABEL, num_classes, m)
+    dtype = np.uint8 if num_classes < 256 else np.uint16
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(m.astype(dtype))).save(buf, format="PNG")
     return base64.b64encode(buf.getvalue()).decode("ascii")
@@ -108,7 +116,8 @@ def encode_label_map(labels: np.ndarray, num_classes: int) -> str:
 
 def decode_label_map(text: str, num_classes: int, shape: tuple[int, int], field: str) -> np.ndarray:
     """The [h, w] int64 map of a base64 PNG, checked: single channel, ``shape`` (read from the
-    PNG header before any pixel is decoded), labels in [0, num_classes)."""
+    PNG header before any pixel is decoded), labels in [0, num_classes], the value
+    num_classes read as ``IGNORE_LABEL`` (masked)."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -134,9 +143,13 @@ def decode_label_map(text: str, num_classes: int, shape: tuple[int, int], field:
         m = np.asarray(im).astype(np.int64)
     except (OSError, ValueError) as exc:
         raise WireError(field, f"cannot decode the PNG ({exc})") from None
-    if m.size and int(m.max()) >= num_classes:
-        raise WireError(field, f"holds label {int(m.max())}, the scene has {num_classes} classes")
-    return m
+    if m.size and int(m.max()) > num_classes:
+        raise WireError(
+            field,
+            f"holds label {int(m.max())}, the scene has {num_classes} classes (the value "
+            f"{num_classes} marks a masked pixel)",
+        )
+    return np.where(m == num_classes, IGNORE_LABEL, m)
 
 
 def level_shape(camera: PinholeCamera, level: str, coarse_stride: int) -> tuple[int, int]:

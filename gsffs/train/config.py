@@ -42,7 +42,7 @@ class GeometryConfig:
     lambda_dssim: float = 0.2
     lambda_distortion: float = 100.0
     lambda_normal: float = 0.05
-    lambda_depth: float = 0.05  # depth prior where the scene has depth
+    lambda_depth: float = 0.05  # joint-phase depth prior, where depth is registered
     appearance_embedding: bool = False  # per-image affine colour (illumination change)
     # Learning rates (GoF = 3DGS); means' rate is multiplied by the scene extent.
     lr_means: float = 1.6e-4

@@ -211,6 +211,16 @@ class Trainer:
             self.joint.plane_optimizer = self.plane_optimizer
 
     @property
+    def depth_prior(self) -> bool:
+        """Whether the joint loss has the depth prior (paper: L = ... + 0.05 L_Depth; the
+        geometry phase is photometric). It compares rendered and measured depth pixel by
+        pixel, so only depth maps registered to the images qualify: 7-Scenes' raw depth
+        comes from another sensor with its own intrinsics and pose, and compared pixel by
+        pixel it would pull surfaces towards the wrong pixels."""
+        depth = self.scene.depth
+        return depth is not None and depth.registered and self.g.lambda_depth > 0
+
+    @property
     def in_joint_phase(self) -> bool:
         return self.iteration >= self.g.iterations
 
@@ -353,7 +363,7 @@ class Trainer:
             rgb = self.appearance(rgb, slot)
         loss = photometric_loss(rgb, view.image, view.mask, g.lambda_dssim)
         terms = {"rgb": float(loss.detach())}
-        if view.depth is not None and g.lambda_depth > 0:
+        if self.depth_prior and view.depth is not None and it >= g.iterations:
             d_loss = depth_loss(out.depth, view.depth, out.alpha)
             if d_loss is not None:
                 loss = loss + g.lambda_depth * d_loss

@@ -299,7 +299,7 @@ class ViewerContent:
         return kinds
 
     def _rasterize(self, channels: torch.Tensor, w2c: np.ndarray, camera: PinholeCamera):
-        mode = "ewa" if self.is_private else self.model.render_mode
+        mode = self.model.render_mode  # as trained; a private scene records it too
         viewmat = torch.as_tensor(w2c, dtype=torch.float32)
         with self.render_lock, torch.no_grad():
             return rasterize(
