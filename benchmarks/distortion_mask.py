@@ -32,9 +32,9 @@ def distortion_stats(localizer, scene, queries: list[int], thresholds: list[floa
     from gsffs.render import rasterize
 
     values = []
+    ch = next(iter(localizer.channels.values()))  # any channels: distortion is geometry's
     for i in queries:
         w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
-        ch = next(iter(localizer.channels.values()))
         with torch.no_grad():
             out = rasterize(*localizer.splats, ch, w2c, scene.cameras[i], mode="gof")
         covered = out.alpha > localizer.cfg.min_alpha

@@ -137,8 +137,9 @@ def _labels(localizer, i: int):
     from gsffs.localize.query import query_labels
 
     scene = localizer.scene
-    image, cam = scene.load_image(i), scene.cameras[i]
-    return query_labels(localizer.encoders, image, cam, scene.names[i], list(localizer.channels))
+    image, cam, mask = scene.load_image(i), scene.cameras[i], localizer.query_mask(i)
+    levels = list(localizer.channels)
+    return query_labels(localizer.encoders, image, cam, scene.names[i], levels, mask)
 
 
 def _start_serve_without_http() -> bool:
