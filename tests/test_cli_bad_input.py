@@ -27,7 +27,8 @@ from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
 from gsffs.train.nvs import output_stems
 from gsffs.train.trainer import Trainer
 
-FAST = ["--set", "coarse_steps=3", "--set", "fine_steps=3", "--quiet"]
+# 3 + 3 steps rarely pass the probe: without search=off the fallback search would run each time
+FAST = ["--set", "coarse_steps=3", "--set", "fine_steps=3", "--set", "search=off", "--quiet"]
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,11 @@ from gsffs.train.trainer import Trainer
 # 28-39x (benchmarks/results/synthetic_refinement.md).
 
 
+# A short refinement for the tests of what flows where (files, label maps, levels): 4 + 4
+# steps rarely pass the probe, and the fallback search would then run on every query.
+SHORT = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4, search="off")
+
+
 @pytest.fixture(scope="module", autouse=True)
 def one_numba_thread():
     """One numba and one torch thread for this module, so its training run and refinements
@@ -176,7 +181,7 @@ def test_privacy_localization_reads_no_image_of_the_map(trained, tmp_path):
     data = Path(scene.source["path"])
     copy = tmp_path / "data"
     shutil.copytree(data, copy)
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    cfg = SHORT
     results = []
     for delete in (False, True):
         scene_copy = load_scene(copy)
@@ -201,7 +206,7 @@ def test_label_maps_are_what_the_client_sends(trained, tmp_path):
     from gsffs.localize.query import load_query_labels, query_labels, save_query_labels
 
     scene, _, private = trained
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    cfg = SHORT
     loc = Localizer(private, scene, "privacy", cfg, n_threads=1)
     centers = scene.centers
     for i in scene.split("query"):
@@ -233,7 +238,7 @@ def test_the_private_file_alone_localizes_label_maps(trained, tmp_path):
 
     scene, model, private = trained
     assert private.views is not None and len(private.views) == len(scene.split("mapping"))
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    cfg = SHORT
     server = Localizer(private, None, "privacy", cfg, n_threads=1)
     full = Localizer(model, scene, "privacy", cfg, n_threads=1)
     queries = scene.split("query")
@@ -273,7 +278,7 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
     assert meta["levels"] == ["coarse"]
     assert [k for k in tensors if k.startswith("labels.")] == ["labels.coarse"]
     coarse = PrivateScene.load(path)
-    cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], coarse_steps=4, fine_steps=4)
+    cfg = SHORT
     server = Localizer(coarse, None, "privacy", cfg, n_threads=1)
     i = scene.split("query")[0]
     q = query_labels(coarse.encoders, scene.load_image(i), scene.cameras[i], "q.png", coarse.levels)

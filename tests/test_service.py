@@ -142,7 +142,10 @@ def server(trained):
         max_request_bytes=256 * 1024,
         max_queued=2,  # small, so that a burst meets backpressure (503)
         max_starts=32,
-        overrides={"coarse_steps": 8, "fine_steps": 8},  # a short refinement
+        # A short refinement without the fallback search: at 8 + 8 steps few results pass the
+        # probe, and the search would run on nearly every request (~8x the time; it has its
+        # own tests in test_localize_pipeline).
+        overrides={"coarse_steps": 8, "fine_steps": 8, "search": "off"},
     )
     holder = {"service": start(cfg), "cfg": cfg}
     yield holder
@@ -357,20 +360,20 @@ def _wait_for_replicas(n: int, timeout: float = 60.0) -> None:
 
 
 def test_replica_killed_under_requests_is_retried_and_restarted(server, trained, tmp_path):
-    """Four slow requests (32 starts each, ~1.5 s) on two replicas; one replica is killed
-    while they run: every request is answered 200 (the front end retries on the other
-    replica), and Serve starts a new replica."""
+    """Four slow requests (16 starts each, ~8 s) on two replicas, which hold two each; one
+    replica is killed 2 s later, when its two have arrived: every request is answered 200
+    (the front end retries on the other replica), and Serve starts a new replica."""
     scene = trained["scene"]
     client = _client(server, trained, tmp_path)
     nets = client.nets()
     i = scene.split("query")[0]
     q = nets.labels(scene.load_image(i), scene.cameras[i], "q")
-    starts = [perturb_pose(scene.w2c[i], 4.0, 0.05, seed=s) for s in range(32)]
+    starts = [perturb_pose(scene.w2c[i], 4.0, 0.05, seed=s) for s in range(16)]
     names = localizer_replicas()
     assert len(names) == 2
     with ThreadPoolExecutor(4) as pool:
         futures = [pool.submit(client.localize_labels, q, None, starts) for _ in range(4)]
-        time.sleep(0.5)
+        time.sleep(2.0)
         ray.kill(ray.get_actor(names[0], namespace="serve"), no_restart=True)
         answers = [f.result(timeout=120) for f in futures]
     assert all(a.status for a in answers)
@@ -421,6 +424,7 @@ def test_fanout_localizes_a_query_set_as_in_process(server, trained, tmp_path, m
     write_poses(tmp_path / "starts.txt", starts)
     common = ["localize", "--model", str(private), "--data", str(trained["data"])]
     common += ["--mode", "privacy", "--set", "coarse_steps=5", "--set", "fine_steps=5"]
+    common += ["--set", "search=off"]  # as the server's (fixture server)
     common += ["--init-poses", str(tmp_path / "starts.txt"), "--quiet"]
     assert cli.main([*common, "--engine", "ray", "--out", str(tmp_path / "ray.txt")]) == 0
     assert cli.main([*common, "--out", str(tmp_path / "here.txt")]) == 0
