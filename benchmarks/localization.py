@@ -215,6 +215,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.evaluate import evaluate_poses, markdown_table
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
+    from gsffs.localize.search import view_spacing_deg
     from gsffs.localize.structure import StructureConfig
     from gsffs.model.scene_file import MapViews, export_private, load_model
 
@@ -378,7 +379,9 @@ def benchmark(args: argparse.Namespace) -> dict:
         "mapping images once, then the queries; GSFFs: refinement only; "
         f"{structure_note}); wall s / query: the whole call over the queries. "
         f"Refinement renders: {feature.render_mode} (the scene was trained with "
-        f"{model.render_mode}); max_distortion {cfg.max_distortion:g}. "
+        f"{model.render_mode}); max_distortion {cfg.max_distortion:g}; search "
+        f"{feature.search_policy} (setting {cfg.search!r}; mapping views "
+        f"{view_spacing_deg(feature.views.w2c):.1f} deg apart). "
         f"Localization settings changed: {', '.join(args.localize_set) or 'none'}; "
         "ok: queries whose status is ok (the others: not_converged / stalled / diverged, "
         "per query with the confidence in the JSON).\n\n"
@@ -399,6 +402,8 @@ def benchmark(args: argparse.Namespace) -> dict:
         "localize_config": dataclasses.asdict(cfg),
         "render_mode": feature.render_mode,
         "trained_render_mode": model.render_mode,
+        "search_policy": feature.search_policy,
+        "view_spacing_deg": view_spacing_deg(feature.views.w2c),
         "command": ["python", "benchmarks/localization.py", *sys.argv[1:]],
         "quick": args.quick,
         "threads": threads,
@@ -454,7 +459,7 @@ def main() -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="localization config override (of the cpu profile), e.g. search=true",
+        help="localization config override (of the cpu profile), e.g. search=always",
     )
     ap.add_argument(
         "--methods",

@@ -114,6 +114,21 @@ def test_the_search_converges_from_30_degrees(trained, mode, at_least):
         assert 0.0 <= t["info"]["confidence"] <= 1.0
 
 
+def test_the_search_runs_first_where_the_mapping_views_are_sparse(trained):
+    """The cpu profile's search "auto": the fallback on this scene (views 5 deg apart);
+    before every refinement on a map of every fourth view (26 deg apart), where a retrieved
+    start may lie outside the refinement's basin."""
+    scene, _, private = trained
+    cfg = LOCALIZE_PROFILES["cpu"]
+    assert cfg.search == "auto"
+    assert Localizer(private, scene, "privacy", cfg, n_threads=1).search_policy == "fallback"
+    views = private.views
+    sparse = MapViews(views.w2c[::4], views.cameras[::4], views.distance)
+    loc = Localizer(dataclasses.replace(private, views=sparse), None, "privacy", cfg, 1)
+    assert loc.search_policy == "always"
+    assert Localizer(private, scene, "privacy", SHORT, 1).search_policy == "off"
+
+
 @pytest.mark.parametrize("mode", ["feature", "privacy"])
 def test_a_refinement_that_did_not_converge_says_so(trained, mode):
     """Without the search, from 30 deg off every trial ends far from the truth and from 5 deg

@@ -18,7 +18,7 @@ from gsffs.configs import Profiles
 MODES = ("feature", "privacy", "photometric")
 RENDER_MODES = ("auto", "gof", "ewa")
 RETRIEVALS = ("auto", "encoder", "thumbnail", "labels")
-SEARCHES = ("off", "fallback", "always")
+SEARCHES = ("off", "fallback", "always", "auto")
 
 
 @dataclass
@@ -71,8 +71,16 @@ class LocalizeConfig:
     # rounds from half the smallest angle down to 2 deg; the best ``search_keep`` race
     # through the first level and the best goes on to the next. "off": every start is
     # refined (the paper); "always": the search before refining; "fallback": the search
-    # only for a query whose refinement from its starts did not end "ok".
+    # only for a query whose refinement from its starts did not end "ok"; "auto": "always"
+    # where the mapping views are sparse (search.view_spacing_deg above
+    # ``search_sparse_deg``), else "fallback". Why: the status cannot see a wrong minimum
+    # that is locally well determined, and from a start outside the refinement's basin one
+    # is likely. Plain refinement converged from retrieval starts ~11 deg off on the demo's
+    # room (views 11 deg apart) and from 20 deg only half the time on fox
+    # (convergence_basin_fox.md); on dino_sparse_ring (views 23.5 deg apart, starts 23.5 deg
+    # off) two queries ended "ok" 7.5 and 22 deg off under "fallback".
     search: str = "off"
+    search_sparse_deg: float = 15.0
     search_angles: tuple[float, ...] = (15.0, 30.0)
     search_keep: int = 2
     search_rounds: int = 8
@@ -85,7 +93,8 @@ class LocalizeConfig:
 LOCALIZE_PROFILES: Profiles[LocalizeConfig] = Profiles("localization profile")
 LOCALIZE_PROFILES.register(
     "cpu",
-    "L-BFGS, 20 coarse + up to 30 fine iterations, the search where that fails (a 2-core CPU)",
+    "L-BFGS, 20 coarse + up to 30 fine iterations, the search first on a sparse map and "
+    "where refinement fails (a 2-core CPU)",
 )(
     lambda: LocalizeConfig(
         20,
@@ -95,7 +104,7 @@ LOCALIZE_PROFILES.register(
         photometric_steps=40,
         photometric_lr=1.0,
         optimizer="lbfgs",
-        search="fallback",
+        search="auto",
         fine_step_tolerance=0.02,
     )
 )

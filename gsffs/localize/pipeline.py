@@ -38,7 +38,7 @@ from gsffs.localize.refine import (
     scene_bounds,
 )
 from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
-from gsffs.localize.search import search
+from gsffs.localize.search import search, view_spacing_deg
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, load_model
 from gsffs.render import rasterize
 from gsffs.threads import adapt_threads, set_threads, user_set_threads
@@ -90,6 +90,11 @@ class Localizer:
         self.n_threads = n_threads
         self.distance = views.distance
         self.bounds = scene_bounds(camera_center(views.w2c))
+        # cfg.search with "auto" resolved for this map
+        self.search_policy = cfg.search
+        if cfg.search == "auto":
+            sparse = view_spacing_deg(views.w2c) > cfg.search_sparse_deg
+            self.search_policy = "always" if sparse else "fallback"
         self.encoders = model.encoders
         # What does not depend on the query: the splats and each level's channels (features
         # in feature mode, one-hot labels in privacy mode; photometric colours depend on the
@@ -361,11 +366,11 @@ def _level_schedules(cfg: LocalizeConfig) -> dict[str, tuple[int, float, float]]
 def _refine_starts(
     localizer: Localizer, levels: list[Level], starts: list[np.ndarray], on_step=None
 ) -> list[RefineResult]:
-    """Refine every start through ``levels`` (``cfg.search`` "off"); "always": search around
-    the starts first and refine the best candidates (one result); "fallback": refine the
-    starts, and only if the best of them is not "ok", search too and keep the better one
-    (:func:`_better`)."""
-    cfg = localizer.cfg
+    """Refine every start through ``levels`` (``localizer.search_policy`` "off"); "always":
+    search around the starts first and refine the best candidates (one result); "fallback":
+    refine the starts, and only if the best of them is not "ok", search too and keep the
+    better one (:func:`_better`)."""
+    cfg, policy = localizer.cfg, localizer.search_policy
 
     def refine(w2c: np.ndarray, run: list[Level], probe: bool) -> RefineResult:
         return refine_pose(
@@ -380,10 +385,10 @@ def _refine_starts(
             cfg.min_confidence if probe else 0.0,
         )
 
-    if cfg.search == "off" or not levels:
+    if policy == "off" or not levels:
         return [refine(w2c, levels, cfg.probe) for w2c in starts]
     plain = None
-    if cfg.search == "fallback":
+    if policy == "fallback":
         results = [refine(w2c, levels, cfg.probe) for w2c in starts]
         plain = pick_best(results)
         if plain.status == "ok":

@@ -96,6 +96,19 @@ def neighbours_between(w2c: np.ndarray, mapping_w2c: np.ndarray, count: int = 2)
     return [between(w2c, mapping_w2c[j]) for j in order]
 
 
+def view_spacing_deg(mapping_w2c: np.ndarray) -> float:
+    """How far apart the mapping cameras look: the median over the views of the rotation
+    (degrees) to the nearest other view; 0 for fewer than two views. A retrieved start is
+    about this far from a query that lies between two views."""
+    rot = np.asarray(mapping_w2c, dtype=np.float64)[:, :3, :3]
+    if len(rot) < 2:
+        return 0.0
+    cos = (np.einsum("aij,bij->ab", rot, rot) - 1.0) / 2.0  # trace(R_a R_b^T) -> cos angle
+    angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    np.fill_diagonal(angles, np.inf)
+    return float(np.median(angles.min(axis=1)))
+
+
 def score(objective: Objective, poses: list[np.ndarray]) -> np.ndarray:
     """``objective`` at each pose (lower is better), forward only; +inf where it is not
     finite (nothing seen)."""
