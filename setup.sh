@@ -17,3 +17,7 @@ fi
 echo "[setup] installing gsffs (editable) and its dependencies"
 "$VPY" -m pip install -q -e ".[dev,dinov2,viewer,serve]"
 "$VPY" -c "import gsffs, torch, numba, pycolmap; print('[setup] ok: gsffs', gsffs.__version__, '| torch', torch.__version__, '| numba', numba.__version__, '| pycolmap', pycolmap.__version__)"
+# The numba kernels compile on first use (minutes on a 2-core CPU) and are cached beside the
+# code: compile them now, once, rather than in the user's first run.
+echo "[setup] compiling the CPU kernels (once; cached)"
+.venv/bin/gsffs warm-up --quiet

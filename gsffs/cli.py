@@ -1182,6 +1182,22 @@ def demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _warm_up_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true")
+
+
+@command(
+    "warm-up",
+    "compile the CPU kernels once (numba caches them; setup.sh runs this)",
+    _warm_up_arguments,
+)
+def warm_up(args: argparse.Namespace) -> int:
+    from gsffs.demo import warm_up as run_warm_up
+
+    run_warm_up(progress=not args.quiet)
+    return 0
+
+
 # ---- view ----------------------------------------------------------------------------------
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -117,3 +118,35 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         "renders/, run/"
     )
     return json.loads(json.dumps(results, default=str))
+
+
+def warm_up(progress: bool = True) -> float:
+    """Compile the CPU kernels once, so that no later run waits for them (numba caches the
+    machine code beside the sources; ``setup.sh`` calls this): the tiny room trained for a
+    few iterations of both phases with GoF renders (the cpu profile's mode; the joint phase's
+    coarse grid renders EWA), its private scene exported, and one query refined in each mode.
+    float32, as every run is (the float64 variants serve the tests' gradient checks). Returns
+    the seconds it took."""
+    say = print if progress else (lambda *a, **k: None)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="gsffs_warm_up_") as tmp:
+        root = Path(tmp)
+        generate_room(root / "scene", ROOMS["tiny"], progress=False)
+        scene = load_scene(root / "scene")
+        say("[warm-up] training the tiny room for a few iterations")
+        overrides = {"geometry.render_mode": "gof", "geometry.iterations": 25}
+        cfg = apply_overrides(TRAIN_PROFILES["room-tiny"], {**overrides, "total_iterations": 30})
+        Trainer(scene, cfg, root / "run").train(progress=False)
+        model = SceneModel.load(root / "run")
+        export_private(model, root / "private.safetensors", MapViews.from_scene(scene))
+        private = PrivateScene.load(root / "private.safetensors")
+        steps = {"coarse_steps": 2, "fine_steps": 2, "photometric_steps": 2, "search": "off"}
+        loc_cfg = apply_overrides(LOCALIZE_PROFILES["cpu"], steps)
+        i = scene.split("query")[0]
+        for mode, rep in (("feature", model), ("privacy", private), ("photometric", model)):
+            say(f"[warm-up] localizing a query ({mode})")
+            localizer = Localizer(rep, scene, mode, loc_cfg)
+            localizer.localize(i, initial_poses(localizer, [i])[i])
+    seconds = time.perf_counter() - t0
+    say(f"[warm-up] done in {seconds:.0f} s")
+    return seconds
