@@ -73,12 +73,10 @@ class LocalizeConfig:
     # refined (the paper); "always": the search before refining; "fallback": the search
     # only for a query whose refinement from its starts did not end "ok"; "auto": "always"
     # where the mapping views are sparse (search.view_spacing_deg above
-    # ``search_sparse_deg``), else "fallback". Why: the status cannot see a wrong minimum
-    # that is locally well determined, and from a start outside the refinement's basin one
-    # is likely. Plain refinement converged from retrieval starts ~11 deg off on the demo's
-    # room (views 11 deg apart) and from 20 deg only half the time on fox
-    # (convergence_basin_fox.md); on dino_sparse_ring (views 23.5 deg apart, starts 23.5 deg
-    # off) two queries ended "ok" 7.5 and 22 deg off under "fallback".
+    # ``search_sparse_deg``), else "fallback". Why: a retrieved start lies about one view
+    # spacing from the query, the refinement's basin is ~10 deg (convergence_basin_fox.md),
+    # and a wrong minimum reached from outside it can pass the probe and the confidence
+    # (localization_dino_sparse_ring_gof_fallback.md).
     search: str = "off"
     search_sparse_deg: float = 15.0
     search_angles: tuple[float, ...] = (15.0, 30.0)
