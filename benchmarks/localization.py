@@ -365,6 +365,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     tr = training
     train_s = "n/a" if tr.get("train_seconds") is None else f"{tr['train_seconds']:.0f} s"
     peak = "n/a" if tr.get("peak_rss_mib") is None else f"{tr['peak_rss_mib']:.0f} MiB"
+    spacing = view_spacing_deg(feature.views.w2c)
     header = (
         f"Localization benchmark: {args.data} ({scene.source.get('format')}) at "
         f"1/{downscale:g} ({cam.width}x{cam.height}), {len(scene.split('mapping'))} mapping / "
@@ -381,7 +382,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         f"Refinement renders: {feature.render_mode} (the scene was trained with "
         f"{model.render_mode}); max_distortion {cfg.max_distortion:g}; search "
         f"{feature.search_policy} (setting {cfg.search!r}; mapping views "
-        f"{view_spacing_deg(feature.views.w2c):.1f} deg apart). "
+        f"{spacing:.1f} deg apart). "
         f"Localization settings changed: {', '.join(args.localize_set) or 'none'}; "
         "ok: queries whose status is ok (the others: not_converged / stalled / diverged, "
         "per query with the confidence in the JSON).\n\n"
@@ -403,7 +404,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         "render_mode": feature.render_mode,
         "trained_render_mode": model.render_mode,
         "search_policy": feature.search_policy,
-        "view_spacing_deg": view_spacing_deg(feature.views.w2c),
+        "view_spacing_deg": spacing,
         "command": ["python", "benchmarks/localization.py", *sys.argv[1:]],
         "quick": args.quick,
         "threads": threads,

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from gsffs.geometry.conventions import camera_center
+from gsffs.geometry.pose_error import rotation_error_deg
 from gsffs.geometry.so3 import so3_exp, so3_log
 from gsffs.localize.refine import Objective
 
@@ -100,11 +101,10 @@ def view_spacing_deg(mapping_w2c: np.ndarray) -> float:
     """How far apart the mapping cameras look: the median over the views of the rotation
     (degrees) to the nearest other view; 0 for fewer than two views. A retrieved start is
     about this far from a query that lies between two views."""
-    rot = np.asarray(mapping_w2c, dtype=np.float64)[:, :3, :3]
-    if len(rot) < 2:
+    w2c = np.asarray(mapping_w2c, dtype=np.float64)
+    if len(w2c) < 2:
         return 0.0
-    cos = (np.einsum("aij,bij->ab", rot, rot) - 1.0) / 2.0  # trace(R_a R_b^T) -> cos angle
-    angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    angles = rotation_error_deg(w2c[:, None], w2c[None, :])  # [M, M], every pair
     np.fill_diagonal(angles, np.inf)
     return float(np.median(angles.min(axis=1)))
 
