@@ -13,7 +13,7 @@ from PIL import Image
 from synthetic import make_scene
 from test_train_features import GEOMETRY, _cfg
 
-from gsffs.audit.config import AUDIT_PROFILES, INPUT_KINDS
+from gsffs.audit.config import AUDIT_PROFILES, DEFAULT_KINDS, INPUT_KINDS
 from gsffs.audit.inputs import split_views
 from gsffs.audit.inverter import UNetInverter, load_inverter, save_inverter, train_inverter
 from gsffs.audit.protocol import run_audit
@@ -85,6 +85,22 @@ def test_unet_overfits_one_image_and_round_trips(tmp_path):
 
 
 # ---- the split -------------------------------------------------------------------------------
+
+
+def test_label_edges_mark_where_segments_meet_not_which_labels_they_have():
+    from gsffs.audit.inputs import label_edges
+
+    k = 4
+    labels = torch.zeros(2, 5, 6, dtype=torch.long)  # two levels
+    labels[0, :, 3:] = 2  # coarse: a vertical cut between columns 2 and 3
+    labels[1, 2:, :] = 1  # fine: a horizontal cut between rows 1 and 2
+    one_hot = torch.nn.functional.one_hot(labels, k).permute(0, 3, 1, 2).reshape(2 * k, 5, 6)
+    edges = label_edges(one_hot.float(), k)
+    assert edges.shape == (2, 5, 6)
+    assert edges[0].nonzero()[:, 1].unique().tolist() == [2] and edges[0].sum() == 5
+    assert edges[1].nonzero()[:, 0].unique().tolist() == [1] and edges[1].sum() == 6
+    permuted = one_hot.reshape(2, k, 5, 6)[:, [3, 0, 1, 2]].reshape(2 * k, 5, 6)
+    assert torch.equal(label_edges(permuted.float(), k), edges)
 
 
 def test_split_of_a_loop_is_disjoint_and_leaves_a_gap():
@@ -159,7 +175,7 @@ def test_protocol_on_one_scene_writes_report_examples_and_weights(runs, tmp_path
     on_disk = json.loads((out / "audit.json").read_text())
     top = {"gate", "label_vs_feature_db", "comparison", "protocol", "summary", "results"}
     assert set(on_disk) >= top | {"config", "storage", "examples"}
-    assert set(on_disk["results"]) == {"run0"} and set(on_disk["summary"]) == set(INPUT_KINDS)
+    assert set(on_disk["results"]) == {"run0"} and set(on_disk["summary"]) == set(DEFAULT_KINDS)
     base = on_disk["baseline_mean_colour"]["run0"]["psnr"]
     for kind, r in on_disk["results"]["run0"].items():
         assert np.isfinite(r["psnr"]) and 0 < r["psnr"] < 60, kind

@@ -14,8 +14,11 @@ from dataclasses import dataclass, field
 from gsffs.configs import Profiles
 
 # What the attack inverts: RGB renders (the reference), feature renders, label renders, and
-# the client's 2D segmentation (what a privacy-mode query sends).
-INPUT_KINDS = ("rgb", "features", "labels", "segmentation")
+# the client's 2D segmentation (what a privacy-mode query sends); by default. On request also
+# the label renders' segment boundaries alone, which tell how much of what labels leak is the
+# partition of the image rather than which label each segment has.
+DEFAULT_KINDS = ("rgb", "features", "labels", "segmentation")
+INPUT_KINDS = (*DEFAULT_KINDS, "label_edges")
 # The attack counts only if it works (dB above the constant image, held-out scenes).
 GATE_DB = {"rgb": 6.0, "features": 3.0}
 
@@ -48,7 +51,7 @@ class AuditConfig:
     flip: bool = True  # random horizontal flips of (map, image) crops
     seed: int = 0
     n_threads: int = 0  # torch and numba threads; 0 = leave as they are
-    kinds: list[str] = field(default_factory=lambda: list(INPUT_KINDS))
+    kinds: list[str] = field(default_factory=lambda: list(DEFAULT_KINDS))
     # Corpus scenes load at native size / this; 0 = auto: at the held-out scenes' image width
     # (protocol.corpus_downscale), the scale the inverters are scored at.
     corpus_downscale: float = 0.0

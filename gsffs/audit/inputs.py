@@ -12,7 +12,10 @@ Scored: per view of a held-out (target) scene, at the working resolution of the 
   strongest map it yields), coarse upsampled bilinearly: K channels per level;
 * ``segmentation``: what a client sends in GSFFs-PR Privacy, the argmax of the segmentation
   head on the real image, as a one-hot (coarse repeated over its 8x8 pixel cells): K channels
-  per level.
+  per level;
+* ``label_edges`` (on request): the boundaries of the label render's segments, 1 where a
+  pixel's label (argmax) differs from its right or lower neighbour's: the partition alone,
+  without which label each segment has: one channel per level.
 
 The target of every map is the real image (``scene.load_image(i)``).
 
@@ -47,6 +50,7 @@ KIND_TITLES = {
     "features": "Feature render (full scene, GSFFs-PR Feature)",
     "labels": "Label render (private scene, GSFFs-PR Privacy)",
     "segmentation": "2D segmentation sent by a client (argmax of the head on the real image)",
+    "label_edges": "Label boundaries (private scene's label render, segment edges only)",
 }
 
 
@@ -75,6 +79,16 @@ def _upsample_nearest(x: torch.Tensor, stride: int, size: tuple[int, int]) -> to
     h, w = x.shape[-2:]
     up = F.interpolate(x[None], size=(h * stride, w * stride), mode="nearest")[0]
     return up[:, : size[0], : size[1]]
+
+
+def label_edges(label_maps: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """[K * L, H, W] label maps (one-hot or blended, K per level) -> [L, H, W]: 1 where a
+    pixel's label (argmax) differs from its right or lower neighbour's, else 0."""
+    labels = label_maps.unflatten(0, (-1, num_classes)).argmax(1)
+    edges = torch.zeros(labels.shape, dtype=torch.bool)
+    edges[:, :, :-1] |= labels[:, :, 1:] != labels[:, :, :-1]
+    edges[:, :-1, :] |= labels[:, 1:, :] != labels[:, :-1, :]
+    return edges.float()
 
 
 def _segmentation_maps(private: PrivateScene, image: torch.Tensor, blend: bool) -> torch.Tensor:
@@ -115,8 +129,12 @@ def image_maps(private: PrivateScene, image: torch.Tensor, kinds: list[str]) -> 
                 f = upsample_features(f[None], private.encoders.coarse_stride, size)[0]
             per_level.append(f[:, : size[0], : size[1]])
         out["features"] = torch.cat(per_level, 0)
-    if "labels" in kinds:
-        out["labels"] = _segmentation_maps(private, image, blend=True)
+    if "labels" in kinds or "label_edges" in kinds:
+        blended = _segmentation_maps(private, image, blend=True)
+        if "labels" in kinds:
+            out["labels"] = blended
+        if "label_edges" in kinds:
+            out["label_edges"] = label_edges(blended, private.num_classes)
     if "segmentation" in kinds:
         out["segmentation"] = _segmentation_maps(private, image, blend=False)
     return {k: v.contiguous() for k, v in out.items()}
@@ -154,7 +172,7 @@ def view_maps(
                 f = upsample_features(f[None], stride, size)[0]
             per_level.append(f)
         out["features"] = torch.cat(per_level, 0)
-    if "labels" in kinds:
+    if "labels" in kinds or "label_edges" in kinds:
         per_level = []
         for lv in levels:
             level_cam = cam.at_stride(stride) if lv == "coarse" else cam
@@ -162,7 +180,11 @@ def view_maps(
             if lv == "coarse":
                 s = upsample_features(s[None], stride, size, normalize=False)[0]
             per_level.append(s)
-        out["labels"] = torch.cat(per_level, 0)
+        rendered = torch.cat(per_level, 0)
+        if "labels" in kinds:
+            out["labels"] = rendered
+        if "label_edges" in kinds:
+            out["label_edges"] = label_edges(rendered, private.num_classes)
     if "segmentation" in kinds:
         out["segmentation"] = _segmentation_maps(private, image, blend=False)
     return image.permute(2, 0, 1).contiguous(), {k: v.contiguous() for k, v in out.items()}

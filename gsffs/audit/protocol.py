@@ -379,6 +379,11 @@ def run_audit(
             "label_ssim": summary["labels"]["ssim"],
             "target_label_ssim_below": TARGET_LABEL_SSIM,
             "meets_label_ssim_target": bool(summary["labels"]["ssim"] < TARGET_LABEL_SSIM),
+            # What the targets can be against this attack: an inverter that learnt no more
+            # than the mean colour scores the constant image, so the widest gap is the
+            # features' lead over it, and no SSIM from labels falls below the constant's.
+            "widest_gap_db": summary["features"]["above_constant_db"],
+            "constant_ssim": float(np.mean([b["ssim"] for b in baselines.values()])),
         }
     report = {
         "kind": "gsffs.privacy_audit",
@@ -515,6 +520,14 @@ def markdown_report(report: dict, out: Path) -> str:
             f"(target >= {c['target_gap_db']:.0f} dB: {gap_ok}); SSIM from labels "
             f"{_fmt(c['label_ssim'], 3)} (target < {c['target_label_ssim_below']}: {ssim_ok})."
         )
+        if "widest_gap_db" in c:
+            lines += [
+                "",
+                f"Against this attack the gap can be at most {_fmt(c['widest_gap_db'])} dB "
+                "(labels that taught the inverter no more than the mean colour would score the "
+                f"constant image), and the constant image's own SSIM is "
+                f"{_fmt(c['constant_ssim'], 3)}.",
+            ]
         lines.append("")
     lines += [
         "## Storage",
