@@ -18,6 +18,12 @@ Usage (the room family of `gsffs privacy-audit --out AUDIT`; repeat --variant):
         --variant "34 classes, coarse + fine" coarse,fine AUDIT/scenes/room_seed{0,9}/run \
         --variant "34 classes, coarse only" coarse AUDIT/scenes/room_seed{0,9}/run \
         --out benchmarks/results/privacy_tradeoff_rooms.json
+
+On real scenes, which have no held-out family to attack, ``--kinds ''`` measures the
+localization side alone:
+
+    python benchmarks/privacy_tradeoff.py --kinds '' --variant "coarse + fine" coarse,fine \
+        runs/fox runs/dino --variant "fine only" fine runs/fox runs/dino ...
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ def localize_private(run: Path, levels: list[str], out: Path, threads: int) -> d
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 
+    out.mkdir(parents=True, exist_ok=True)
     model = SceneModel.load(run)
     scene = load_scene(model.meta["data"], downscale=model.downscale)
     private_file = out / f"{_slug(repo_relative(run))}_private.safetensors"
@@ -85,18 +92,20 @@ def benchmark(args: argparse.Namespace) -> dict:
     for name, levels_arg, *runs in args.variant:
         levels = [lv for lv in levels_arg.split(",") if lv]
         out = work / _slug(name)
-        cfg = apply_overrides(
-            AUDIT_PROFILES["default"],
-            {"kinds": args.kinds, "private_levels": levels, "n_threads": args.threads,
-             "num_examples": 2, **parse_set_args(args.audit_set)},
-        )  # fmt: skip
-        print(f"[tradeoff] {name}: attack ({','.join(cfg.kinds)}) on {len(runs)} runs")
-        report = run_audit([], [Path(r) for r in runs], out, cfg, progress=False,
-                           corpus=args.corpus)  # fmt: skip
-        attack = {
-            kind: {k: s[k] for k in ("psnr", "ssim", "above_constant_db")}
-            for kind, s in report["summary"].items()
-        }
+        attack = {}
+        if args.kinds:
+            cfg = apply_overrides(
+                AUDIT_PROFILES["default"],
+                {"kinds": args.kinds, "private_levels": levels, "n_threads": args.threads,
+                 "num_examples": 2, **parse_set_args(args.audit_set)},
+            )  # fmt: skip
+            print(f"[tradeoff] {name}: attack ({','.join(cfg.kinds)}) on {len(runs)} runs")
+            report = run_audit([], [Path(r) for r in runs], out, cfg, progress=False,
+                               corpus=args.corpus)  # fmt: skip
+            attack = {
+                kind: {k: s[k] for k in ("psnr", "ssim", "above_constant_db")}
+                for kind, s in report["summary"].items()
+            }
         print(f"[tradeoff] {name}: privacy localization")
         per_run = {repo_relative(Path(r)): localize_private(Path(r), levels, out, args.threads)
                    for r in runs}  # fmt: skip
@@ -110,7 +119,7 @@ def benchmark(args: argparse.Namespace) -> dict:
         variants.append({
             "name": name, "levels": levels, "runs": [repo_relative(Path(r)) for r in runs],
             "attack": attack, "localization": loc, "localization_per_run": per_run,
-            "audit": repo_relative(out / "audit.json"),
+            "audit": repo_relative(out / "audit.json") if attack else None,
         })  # fmt: skip
         print(f"[tradeoff] {name}: {attack} {loc}")
     return {
@@ -147,7 +156,7 @@ def table(report: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--corpus", nargs="+", required=True, help="the attacker's scene folders")
+    ap.add_argument("--corpus", nargs="*", default=[], help="the attacker's scene folders")
     ap.add_argument(
         "--variant",
         nargs="+",
@@ -156,12 +165,19 @@ def main() -> None:
         metavar="NAME LEVELS RUN",
         help="a name, the kept levels (coarse,fine | coarse | fine) and the held-out runs",
     )
-    ap.add_argument("--kinds", type=lambda s: s.split(","), default=["labels", "segmentation"])
+    ap.add_argument(
+        "--kinds",
+        type=lambda s: [k for k in s.split(",") if k],
+        default=["labels", "segmentation"],
+        help="what the attack inverts; empty (--kinds '') for privacy localization alone",
+    )
     ap.add_argument("--audit-set", nargs="*", default=[], help="audit config overrides")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="runs/privacy_tradeoff", help="audits and private files")
     ap.add_argument("--out", default=None, help="JSON report (a .md table beside it)")
     args = ap.parse_args()
+    if args.kinds and not args.corpus:
+        ap.error("the attack needs --corpus (or --kinds '' for localization alone)")
     for v in args.variant:
         if len(v) < 3:
             ap.error(f"--variant needs NAME LEVELS RUN..., got {v}")
