@@ -133,23 +133,22 @@ def benchmark(args: argparse.Namespace) -> dict:
 
 def table(report: dict) -> str:
     kinds = report["kinds"]
-    head = " | ".join(f"{k} inversion PSNR / SSIM / over constant" for k in kinds)
-    lines = [
-        "| variant | " + head + " | privacy localization median R / t | within 2 deg / 2 % "
-        "| ok | s / query |",
-        "| --- | " + " | ".join("---" for _ in kinds) + " | --- | --- | --- | --- |",
-    ]
+    head = [f"{k} inversion PSNR / SSIM / over constant" for k in kinds]
+    head += ["privacy localization median R / t", "within 2 deg / 2 %", "ok", "s / query"]
+    lines = ["| variant | " + " | ".join(head) + " |", "| --- |" + " --- |" * len(head)]
     for v in report["variants"]:
         a, loc = v["attack"], v["localization"]
         cells = [
             f"{a[k]['psnr']:.2f} / {a[k]['ssim']:.3f} / {a[k]['above_constant_db']:+.2f}"
             for k in kinds
         ]
-        lines.append(
-            f"| {v['name']} | " + " | ".join(cells) + f" | {loc['median_r_err_deg']:.2f} deg / "
-            f"{100 * loc['median_t_rel']:.2f} % | {100 * loc['within_2deg_2pct']:.0f} % | "
-            f"{loc['num_ok']}/{loc['num_queries']} | {loc['seconds_per_query']:.2f} |"
-        )
+        cells += [
+            f"{loc['median_r_err_deg']:.2f} deg / {100 * loc['median_t_rel']:.2f} %",
+            f"{100 * loc['within_2deg_2pct']:.0f} %",
+            f"{loc['num_ok']}/{loc['num_queries']}",
+            f"{loc['seconds_per_query']:.2f}",
+        ]
+        lines.append(f"| {v['name']} | " + " | ".join(cells) + " |")
     lines += ["", f"Command: `{report['command']}`", ""]
     return "\n".join(lines)
 
