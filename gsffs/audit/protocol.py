@@ -380,8 +380,9 @@ def run_audit(
             "target_label_ssim_below": TARGET_LABEL_SSIM,
             "meets_label_ssim_target": bool(summary["labels"]["ssim"] < TARGET_LABEL_SSIM),
             # What the targets can be against this attack: an inverter that learnt no more
-            # than the mean colour scores the constant image, so the widest gap is the
-            # features' lead over it, and no SSIM from labels falls below the constant's.
+            # than the mean colour scores the constant image, so the widest gap that means
+            # "labels hide more" is the features' lead over it, and a label SSIM under the
+            # constant's would mean an inverter worse than the mean colour, not more privacy.
             "widest_gap_db": summary["features"]["above_constant_db"],
             "constant_ssim": float(np.mean([b["ssim"] for b in baselines.values()])),
         }
