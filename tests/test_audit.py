@@ -266,6 +266,32 @@ def test_command_held_out_scene_and_train_equals_eval(runs, tmp_path, capsys):
     )
 
 
+def test_attack_without_the_target_nets_maps_through_another_scene(runs, tmp_path, monkeypatch):
+    """attacker_nets=other: the inverters of each held-out scene learn from the attacker's
+    images mapped by the next held-out scene's nets, never by the target's own."""
+    import gsffs.audit.protocol as protocol
+
+    used = []
+    real = protocol.image_maps
+
+    def spy(private, image, kinds):
+        used.append(private.means.shape[0])  # the Gaussian count tells the scenes apart
+        return real(private, image, kinds)
+
+    monkeypatch.setattr(protocol, "image_maps", spy)
+    corpus = [SceneModel.load(runs[1]).meta["data"]]
+    cfg = _tiny_cfg(kinds=["labels"], attacker_nets="other", num_examples=0)
+    with pytest.raises(InputError, match="two or more held-out runs"):
+        run_audit([], [runs[0]], tmp_path / "one", cfg, progress=False, corpus=corpus)
+    report = run_audit([], list(runs), tmp_path / "two", cfg, progress=False, corpus=corpus)
+    sizes = [SceneModel.load(r).private().means.shape[0] for r in runs]
+    assert sizes[0] != sizes[1]
+    half = len(used) // 2
+    assert set(used[:half]) == {sizes[1]} and set(used[half:]) == {sizes[0]}
+    assert "ANOTHER" in report["protocol"]["attack"]
+    assert set(report["results"]) == {"run0", "run1"}
+
+
 def test_command_without_scenes_builds_and_audits_the_room_family(tmp_path):
     out = tmp_path / "family"
     common = ["--profile", "tiny", "--set", "n_threads=1", "--quiet", "--out", str(out)]

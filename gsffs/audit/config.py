@@ -63,6 +63,11 @@ class AuditConfig:
     # The label levels the audited private scenes keep (export_private's levels; empty: all
     # of the model's): label renders and the client's segmentation carry these levels only.
     private_levels: list[str] = field(default_factory=list)
+    # Whose query-side nets map the attacker's images: "target", the held-out scene's own
+    # (every client holds them, and the private file ships them); "other", the next held-out
+    # scene's (needs two or more): an attacker who holds the map but not its nets, with a
+    # trained scene of its own, as in the paper's protocol.
+    attacker_nets: str = "target"
     log_interval: int = 20
     family: FamilyConfig = field(default_factory=FamilyConfig)
 

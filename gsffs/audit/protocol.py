@@ -284,6 +284,12 @@ def run_audit(
         mode = "held-out scenes"
     say(f"[privacy-audit] protocol: {mode}; corpus {len(images)} images")
 
+    if cfg.attacker_nets not in ("target", "other"):
+        raise InputError(f"attacker_nets must be 'target' or 'other', got {cfg.attacker_nets!r}")
+    if cfg.attacker_nets == "other" and len(targets) < 2:
+        raise InputError("attacker_nets=other maps through another held-out scene's nets: "
+                         f"give two or more held-out runs, got {len(targets)}")  # fmt: skip
+
     # ---- per target: its maps, its inverters, the scores ---------------------------------
     mean_rgb = torch.stack([im.mean((1, 2)) for im in images]).mean(0)
     results: dict[str, dict] = {}
@@ -291,7 +297,10 @@ def run_audit(
     examples: list[Path] = []
     shared: dict[str, tuple] = {}  # kind -> (inverter, history): kinds independent of the target
     render_s = 0.0
-    for t in targets:
+    for ti, t in enumerate(targets):
+        nets = (
+            t.private if cfg.attacker_nets == "target" else targets[(ti + 1) % len(targets)].private
+        )
         t0 = time.perf_counter()
         ev = collect_maps(
             t.name, t.model, t.private, t.scene, eval_views[t.name], kinds, n_threads, progress
@@ -308,9 +317,15 @@ def run_audit(
                 model, history = shared[kind]
             else:
                 inputs = [
-                    image_maps(t.private, im.permute(1, 2, 0), [kind])[kind].to(torch.float16)
+                    image_maps(nets, im.permute(1, 2, 0), [kind])[kind].to(torch.float16)
                     for im in images
                 ]
+                if inputs[0].shape[0] != ev.channels(kind):
+                    raise InputError(
+                        f"{kind}: the attacker's nets give {inputs[0].shape[0]} channels, the "
+                        f"target {t.name} renders {ev.channels(kind)} (attacker_nets="
+                        f"{cfg.attacker_nets}: the scenes differ in classes, levels or dims)"
+                    )
                 say(f"[privacy-audit] {t.name}: inverter from {kind} ({inputs[0].shape[0]} ch)")
                 model, history = _train(kind, inputs, images, cfg, progress, f"inverter[{kind}]")
                 del inputs
@@ -393,8 +408,14 @@ def run_audit(
         "comparison": comparison,
         "protocol": {
             "mode": mode,
-            "attack": "inverters learn from the attacker's images mapped by the target's own "
-            "query-side nets (gsffs.audit.inputs.image_maps); RGB from the images themselves",
+            "attack": (
+                "inverters learn from the attacker's images mapped by the target's own "
+                "query-side nets (gsffs.audit.inputs.image_maps); RGB from the images themselves"
+                if cfg.attacker_nets == "target"
+                else "inverters learn from the attacker's images mapped by ANOTHER held-out "
+                "scene's query-side nets (attacker_nets=other: the map without its nets); RGB "
+                "from the images themselves"
+            ),
             "corpus": sources,
             "corpus_images": len(images),
             "eval_scenes": [
