@@ -183,6 +183,14 @@ def test_protocol_on_one_scene_writes_report_examples_and_weights(runs, tmp_path
         assert -1 <= r["ssim"] <= 1 and r["lpips"] is None
         assert len(r["per_image"]) == on_disk["protocol"]["eval_scenes"][0]["num_views"]
         load_inverter(r["weights"])
+    # The bounds the leak targets are read against: the features' lead over the constant
+    # image, and the constant image's own SSIM.
+    comparison = on_disk["comparison"]
+    assert comparison["widest_gap_db"] == pytest.approx(
+        on_disk["summary"]["features"]["above_constant_db"]
+    )
+    constant_ssim = on_disk["baseline_mean_colour"]["run0"]["ssim"]
+    assert comparison["constant_ssim"] == pytest.approx(constant_ssim)
     # RGB learns from the images themselves, once; the other kinds per target (its nets)
     assert Path(on_disk["results"]["run0"]["rgb"]["weights"]).name == "rgb.safetensors"
     assert Path(on_disk["results"]["run0"]["labels"]["weights"]).name == "run0_labels.safetensors"

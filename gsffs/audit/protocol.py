@@ -219,6 +219,11 @@ def run_audit(
         raise InputError("the audit needs at least one held-out run")
     if eval_data is not None and len(evals) > 1:
         raise InputError("--data names the scene of one eval run; several were given")
+    if cfg.attacker_nets not in ("target", "other"):
+        raise InputError(f"attacker_nets must be 'target' or 'other', got {cfg.attacker_nets!r}")
+    if cfg.attacker_nets == "other" and len(evals) < 2:
+        raise InputError("attacker_nets=other maps through another held-out scene's nets: "
+                         f"give two or more held-out runs, got {len(evals)}")  # fmt: skip
 
     # ---- the held-out scenes and the runs whose images only are the attacker's -----------
     eval_files = {resolve_model_path(r).resolve() for r in evals}
@@ -283,12 +288,6 @@ def run_audit(
     else:
         mode = "held-out scenes"
     say(f"[privacy-audit] protocol: {mode}; corpus {len(images)} images")
-
-    if cfg.attacker_nets not in ("target", "other"):
-        raise InputError(f"attacker_nets must be 'target' or 'other', got {cfg.attacker_nets!r}")
-    if cfg.attacker_nets == "other" and len(targets) < 2:
-        raise InputError("attacker_nets=other maps through another held-out scene's nets: "
-                         f"give two or more held-out runs, got {len(targets)}")  # fmt: skip
 
     # ---- per target: its maps, its inverters, the scores ---------------------------------
     mean_rgb = torch.stack([im.mean((1, 2)) for im in images]).mean(0)
