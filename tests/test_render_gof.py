@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from gsffs.geometry.se3 import se3_exp
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import bin_gaussians, project_gaussians, rasterize
-from gsffs.render.gof import gof_ray_params, rasterize_gof, ray_bounds
+from gsffs.render.gof import gof_ray_params, rasterize_gof, ray_bounds, ray_bounds_reference
 from gsffs.render.reference import GOF_FAR, GOF_NEAR, pixel_rays, rasterize_gof_reference
 
 FIELDS = ("render", "alpha", "depth", "median_depth", "normal", "distortion")
@@ -119,6 +120,24 @@ def test_kernels_match_reference_float32(with_bg):
     assert (out.median_ids == ref.median_ids).float().mean() > 0.999
     assert stats["pairs"] > 0
     assert float(out.alpha.max()) > 0.9 and float(out.distortion.max()) > 0
+
+
+def test_bounds_kernel_matches_the_reference_boxes():
+    """The numba boxes equal the torch reference's, the empty box of a Gaussian that never
+    reaches 1/255 and the unbounded one of a Gaussian around the camera included."""
+    means, quats, scales, opac, _ = (x.float() for x in make_scene(400, 1, seed=3))
+    means[0], scales[0] = torch.tensor([0.0, 0.0, 0.5]), torch.tensor([2.0, 2.0, 2.0])
+    opac[1] = 0.002  # below 1/255
+    params = gof_ray_params(means, quats, scales, torch.eye(4))
+    for margins in ((0.0, 0.0), (0.01, 0.02)):
+        box = ray_bounds(params, opac, *margins)
+        ref = ray_bounds_reference(params, opac, *margins)
+        assert np.array_equal(np.isinf(box), np.isinf(ref)), "empty / unbounded boxes differ"
+        assert list(box[0]) == [-np.inf, np.inf, -np.inf, np.inf]
+        assert list(box[1]) == [np.inf, -np.inf, np.inf, -np.inf]
+        finite = np.isfinite(ref)
+        assert finite.sum() > 1000
+        np.testing.assert_allclose(box[finite], ref[finite], rtol=1e-12, atol=1e-12)
 
 
 def test_bounds_hold_every_visible_ray():

@@ -38,8 +38,9 @@ _CONSTS = {
 
 
 def _forward_numpy(
-    means2d, conics, opacities, colors, background, tile_offsets, flatten_ids, bins: TileBins
-):
+    means2d, conics, opacities, colors, background, rows, tile_offsets, flatten_ids,
+    bins: TileBins,
+):  # fmt: skip
     """Run the forward kernel on numpy arrays; returns numpy outputs and the pair count."""
     width, height, tile_size = bins.width, bins.height, bins.tile_size
     dtype = colors.dtype
@@ -58,6 +59,7 @@ def _forward_numpy(
             opacities,
             colors,
             background,
+            rows,
             tile_offsets,
             flatten_ids,
             width,
@@ -92,7 +94,9 @@ def _prepare(means2d, conics, opacities, colors, background, bins: TileBins):
     bg = np.zeros(n_ch, arrays[0].dtype) if background is None else as_numpy(background)
     offs = np.ascontiguousarray(as_numpy(bins.tile_offsets), dtype=np.int64)
     ids = np.ascontiguousarray(as_numpy(bins.flatten_ids), dtype=np.int32)
-    return (*arrays, bg, offs, ids)
+    rows = np.empty((n, 2), np.float64)
+    K.row_extents(arrays[0], arrays[1], arrays[2], ALPHA_MIN, rows)
+    return (*arrays, bg, rows, offs, ids)
 
 
 class _RasterizeToPixels(torch.autograd.Function):
@@ -132,7 +136,7 @@ class _RasterizeToPixels(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_render, v_alpha, _v_median):
         t_final_t, last_t, render_t = ctx.saved_tensors
-        means2d, conics, opacities, colors, bg, offs, ids = ctx.arrays
+        means2d, conics, opacities, colors, bg, rows, offs, ids = ctx.arrays
         width, height, tile_size, n_threads = ctx.geometry
         dtype = colors.dtype
         n, n_ch = colors.shape
@@ -159,6 +163,7 @@ class _RasterizeToPixels(torch.autograd.Function):
                     conics,
                     opacities,
                     colors,
+                    rows,
                     offs,
                     ids,
                     width,

@@ -7,7 +7,8 @@ semantics are written out in ``reference``, GoF section) in pieces:
 * :func:`gof_ray_params`: per Gaussian the 20 ray-space numbers the kernels read (plain
   differentiable torch: gradients reach the Gaussians and the pose);
 * :func:`ray_bounds`: per Gaussian a conservative ray-space box of its alpha >= 1/255 rays,
-  so the kernels skip a tile's entry whose box misses the tile;
+  so the kernels skip a tile's entry whose box misses the tile, and the tile's rows it
+  misses (a numba kernel; :func:`ray_bounds_reference` in torch states the maths);
 * :func:`rasterize_gof`: the kernels behind a ``torch.autograd.Function`` with exact
   gradients to the ray-space parameters, opacities, channels and background; returns
   ``GofMaps`` (``output``), as ``reference.rasterize_gof_reference`` does.
@@ -38,7 +39,7 @@ from gsffs.render.reference import (
 )
 from gsffs.threads import kernel_threads
 
-__all__ = ["N_PARAMS", "gof_ray_params", "ray_bounds", "rasterize_gof"]
+__all__ = ["N_PARAMS", "gof_ray_params", "ray_bounds", "ray_bounds_reference", "rasterize_gof"]
 
 SCALE_EPS2 = 1e-7  # GoF: S^-2 = 1 / (s^2 + 1e-7)
 N_PARAMS = G.N_PARAMS
@@ -77,8 +78,21 @@ _CONSTS: dict = {}
 BOUNDS_SLACK = 0.01  # bounds hold alpha >= (1/255) / 1.01: float32 error is far smaller
 
 
-@torch.no_grad()
 def ray_bounds(params: Tensor, opacities: Tensor, margin_x: float, margin_y: float) -> np.ndarray:
+    """Per Gaussian a ray-space box (rx0, rx1, ry0, ry1) [N, 4] float64 holding every ray
+    whose alpha can reach 1/255, widened by (margin_x, margin_y); the kernels skip a tile's
+    entry (and the rows of a tile) the box misses. The numba kernel of
+    :func:`ray_bounds_reference`, which states the maths."""
+    out = np.empty((params.shape[0], 4), np.float64)
+    geom = np.ascontiguousarray(as_numpy(params))
+    G.ray_bounds_kernel(geom, as_numpy(opacities), margin_x, margin_y, BOUNDS_SLACK, out)
+    return out
+
+
+@torch.no_grad()
+def ray_bounds_reference(
+    params: Tensor, opacities: Tensor, margin_x: float, margin_y: float
+) -> np.ndarray:
     """Per Gaussian a ray-space box (rx0, rx1, ry0, ry1) [N, 4] float64 holding every ray
     whose alpha can reach 1/255, widened by (margin_x, margin_y); the kernels skip a tile's
     entry when its box misses the tile.
@@ -135,6 +149,7 @@ class _RasterizeGof(torch.autograd.Function):
         ctx,
         params,
         bounds,
+        rows,
         opacities,
         colors,
         background,
@@ -169,14 +184,14 @@ class _RasterizeGof(torch.autograd.Function):
         with kernel_threads(n_threads):
             if height > 0 and width > 0:
                 G.forward_kernel(
-                    arrays[0], bounds, *arrays[1:], bg, rx, ry, offs, ids, width, height,
+                    arrays[0], bounds, rows, *arrays[1:], bg, rx, ry, offs, ids, width, height,
                     tile_size, consts,
                     render, t_final, normal, dsum, med_depth, dist, d1, d2, mref, last, med_pos,
                     median, tile_pairs,
                 )  # fmt: skip
         if stats is not None:
             stats["pairs"] = int(tile_pairs.sum())
-        ctx.arrays = (arrays[0], bounds, *arrays[1:], bg, rx, ry, offs, ids)
+        ctx.arrays = (arrays[0], bounds, rows, *arrays[1:], bg, rx, ry, offs, ids)
         ctx.geometry = (width, height, tile_size, near, far, n_threads)
         ctx.stats = stats
         ctx.has_background = background is not None
@@ -199,7 +214,7 @@ class _RasterizeGof(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_render, v_alpha, v_normal, v_dsum, v_median, v_dist, _v_ids):
         t_final_t, d1, d2, mref, last, med_pos = ctx.saved_tensors
-        params, bounds, opac, colors, bg, rx, ry, offs, ids = ctx.arrays
+        params, bounds, rows, opac, colors, bg, rx, ry, offs, ids = ctx.arrays
         width, height, tile_size, near, far, n_threads = ctx.geometry
         dtype = t_final_t.dtype
         n, n_ch = colors.shape
@@ -216,24 +231,29 @@ class _RasterizeGof(torch.autograd.Function):
             grad(v_median, hw),
             grad(v_dist, hw),
         )
-        grads = np.zeros((n, G.N_GRAD_FIXED + n_ch), colors.dtype)
+        # dL/dcolour (a channel product per block, C more columns per entry) only when asked.
+        channel_grads = bool(ctx.needs_input_grad[4])
+        n_cols = G.N_GRAD_FIXED + (n_ch if channel_grads else 0)
+        grads = np.zeros((n, n_cols), colors.dtype)
         with kernel_threads(n_threads):
             if ids.shape[0] > 0 and height > 0 and width > 0:
-                entry, written = entry_buffers(len(ids), G.N_GRAD_FIXED + n_ch, colors.dtype)
+                entry, written = entry_buffers(len(ids), n_cols, colors.dtype)
                 G.backward_kernel(
-                    params, bounds, opac, colors, bg, rx, ry, offs, ids, width, height, tile_size,
-                    _consts(colors.dtype, near, far), t_final_t.numpy(), d1.numpy(),
-                    d2.numpy(), mref.numpy(), last.numpy(), med_pos.numpy(), *vs, entry, written,
+                    params, bounds, rows, opac, colors, bg, rx, ry, offs, ids, width, height,
+                    tile_size, _consts(colors.dtype, near, far), t_final_t.numpy(), d1.numpy(),
+                    d2.numpy(), mref.numpy(), last.numpy(), med_pos.numpy(), *vs, channel_grads,
+                    entry, written,
                 )  # fmt: skip
                 sum_entries(entry, written, ids, grads)
         if ctx.stats is not None:
             ctx.stats["pairs_backward"] = int(last.sum())
         g = torch.from_numpy(grads)
         v_bg = None
-        if ctx.has_background and ctx.needs_input_grad[3] and v_render is not None:
+        if ctx.has_background and ctx.needs_input_grad[5] and v_render is not None:
             v_bg = (t_final_t[..., None] * v_render).sum((0, 1))
         nfix = G.N_GRAD_FIXED
-        return (g[:, : nfix - 1], None, g[:, nfix - 1], g[:, nfix:], v_bg) + (None,) * 7
+        v_colors = g[:, nfix:] if channel_grads else None
+        return (g[:, : nfix - 1], None, None, g[:, nfix - 1], v_colors, v_bg) + (None,) * 7
 
 
 def rasterize_gof(
@@ -279,8 +299,11 @@ def rasterize_gof(
         background = background.to(dtype)
     rays_x, rays_y = pixel_rays(width, height, fx, fy, cx, cy, dtype)
     bounds = ray_bounds(params, opacities, 1.0 / fx, 1.0 / fy)
+    # The same box in image rows (rays_y[y] = (y + 0.5 - cy) / fy; the box's 1-px margin
+    # covers the rounding): the kernels walk only the rows of a tile it reaches.
+    rows = np.ascontiguousarray(bounds[:, 2:4] * fy + (cy - 0.5))
     raw = _RasterizeGof.apply(
-        params, bounds, opacities, colors, background, rays_x, rays_y, bins, float(near),
+        params, bounds, rows, opacities, colors, background, rays_x, rays_y, bins, float(near),
         float(far), n_threads, stats,
     )  # fmt: skip
     return GofMaps.from_sums(*raw)

@@ -6,7 +6,8 @@ module holds what the two share:
 
 * :func:`tile_box`: the pixel rectangle of a tile;
 * :func:`composite`: one front-to-back compositing step of a pixel (transmittance update and
-  the termination test, which forward and backward must agree on bit for bit);
+  the termination test, which forward and backward must agree on bit for bit), and
+  :func:`latest`, the select-free update of a pixel's list positions;
 * the channel stage: a pixel blends a Gaussian's whole channel vector with one weight, so
   per tile the channels are matrix products (``np.dot``, BLAS) of the entries' weights over
   the tile's pixels and the entries' channel rows (:func:`gather_rows`,
@@ -62,12 +63,42 @@ def composite(t_before, alpha, active, t_min, zero, one):
 
 
 @njit(inline="always")
+def latest(pos, jj, cond):
+    """``jj`` where ``cond`` else ``pos``, for list positions that only grow (jj > pos).
+
+    The kernels update per-pixel state with arithmetic like this, never as
+    ``x[p] = v if c else x[p]``: LLVM turns that form into masked stores, which are slow on
+    AMD's Zen cores (the EWA forward's pixel loop ran 1.6x slower with them on a Zen 2).
+    """
+    return max(pos, jj * np.int32(cond))
+
+
+@njit(inline="always")
 def gather_rows(table, ids, n):
     """table[ids[:n]] as a fresh contiguous [max(n, 1), C] array (rows n.. unset)."""
     rows = np.empty((max(n, 1), table.shape[1]), table.dtype)
     for e in range(n):
         rows[e] = table[ids[e]]
     return rows
+
+
+@njit(inline="always")
+def row_span(rows, gid, y0, th):
+    """The rows [r0, r1) of a tile (top row ``y0``, ``th`` rows) where Gaussian ``gid`` can
+    reach the alpha cut, as unsigned ints; r1 <= r0 when none.
+
+    ``rows`` [N, 2] (first, last) image rows, a conservative float bound (see
+    ``kernels_ewa.row_extents``, ``gof.rasterize_gof``). Pixels off the span have alpha 0:
+    the kernels skip them, which changes no output. In the tile's row-major pixels the span
+    is one contiguous range, so the pixel loop keeps its one vectorised form, only its bounds
+    change. (Its index must be unsigned: numba wraps negative indices around, and that
+    select in every address stops LLVM vectorising the loop.)
+    """
+    lo = max(np.float64(rows[gid, 0]) - y0, 0.0)
+    hi = min(np.float64(rows[gid, 1]) - y0, th - 1.0)
+    if not hi >= lo:  # also catches NaN
+        return np.uint64(0), np.uint64(0)
+    return np.uint64(math.ceil(lo)), np.uint64(math.floor(hi) + 1)
 
 
 # Entries per block of the channel products: the weight and product buffers of a tile are

@@ -37,12 +37,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from gsffs.render.binning import _alpha_extents
 from gsffs.render.kernels_common import (
     BLOCK,
     add_blended_channels,
     composite,
     fexp,
     gather_rows,
+    latest,
+    row_span,
     tile_box,
     write_channel_grads,
 )
@@ -71,6 +74,22 @@ def _eval_alpha(dx, dy, a, b, c, o, half, alpha_max, alpha_min, zero):
     return sigma, g, alpha
 
 
+@njit(parallel=True, cache=True)
+def row_extents(means2d, conics, opacities, alpha_min, out_rows):
+    """Per Gaussian, the image rows (first, last) [N, 2] its alpha can reach ``alpha_min``
+    on (float, conservative: ``binning._alpha_extents``'s slack and margin); (inf, -inf)
+    where it never does, (-inf, inf) for a degenerate conic."""
+    for g in prange(means2d.shape[0]):
+        _, ey = _alpha_extents(conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], alpha_min)
+        if ey < 0.0:
+            out_rows[g, 0] = np.inf
+            out_rows[g, 1] = -np.inf
+        else:  # row y is reached if |y + 0.5 - my| <= ey
+            my = np.float64(means2d[g, 1]) - 0.5
+            out_rows[g, 0] = my - ey
+            out_rows[g, 1] = my + ey
+
+
 @njit(parallel=True, fastmath=True, cache=True)
 def forward_kernel(
     means2d,
@@ -78,6 +97,7 @@ def forward_kernel(
     opacities,
     colors,
     background,
+    rows,
     tile_offsets,
     flatten_ids,
     width,
@@ -118,7 +138,7 @@ def forward_kernel(
         trans = np.empty(n_pix, dtype)
         active = np.empty(n_pix, dtype)  # 1 until the pixel terminates, then 0
         last = np.zeros(n_pix, np.int32)
-        median = np.empty(n_pix, np.int32)
+        median = np.zeros(n_pix, np.int32)  # list position (1-based) of the median, 0: none
         # Row e: the weights T alpha of the block's e-th entry that can reach a pixel (gid in
         # gids[e]); blended into acc when the block is full.
         weights = np.empty((BLOCK, n_pix), dtype)
@@ -132,7 +152,6 @@ def forward_kernel(
             py[p] = py[p] + half
             trans[p] = one
             active[p] = one
-            median[p] = -1
 
         n_active = n_pix
         n_used = 0
@@ -147,22 +166,31 @@ def forward_kernel(
             op = opacities[gid]
             jj = np.int32(j - start + 1)
             pairs += n_active
+            # An entry with an empty span still takes its (zero) row in the block: the
+            # blocks' sums, and so the render, stay bit-identical to walking every pixel.
+            r0, r1 = row_span(rows, gid, y0, th)
+            p0, p1 = r0 * np.uint64(tw), max(r0, r1) * np.uint64(tw)
             weight = weights[n_used]
             gids[n_used] = gid
             n_used += 1
+            weight[:] = zero  # the pixels off the span
             n_term = zero  # a float count: integer reductions of bools stop vectorisation
-            for p in range(n_pix):
+            for i in range(p1 - p0):
+                p = p0 + np.uint64(i)  # unsigned (row_span)
                 _, _, alpha = _eval_alpha(
                     px[p] - mx, py[p] - my, ca, cb, cc, op, half, alpha_max, alpha_min, zero
                 )
                 t_before = trans[p]
-                t_after, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
-                weight[p] = t_before * alpha if blend else zero
-                trans[p] = t_after if blend else t_before
-                median[p] = gid if blend & (t_before > half) else median[p]
-                last[p] = jj if blend else last[p]
-                active[p] = zero if term else active[p]
-                n_term += one if term else zero
+                _, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
+                # Arithmetic updates, no `x[p] = v if c else x[p]` (see kernels_common).
+                blended = one if blend else zero
+                terminated = one if term else zero
+                weight[p] = blended * (t_before * alpha)
+                trans[p] = t_before * (one - blended * alpha)
+                median[p] = latest(median[p], jj, blend & (t_before > half))
+                last[p] = latest(last[p], jj, blend)
+                active[p] = active[p] * (one - terminated)
+                n_term += terminated
             if n_used == BLOCK:
                 add_blended_channels(acc, weights, gids, n_used, colors)
                 n_used = 0
@@ -179,7 +207,7 @@ def forward_kernel(
                 out_render[y, x, k] = acc[p, k] + tp * background[k]
             out_t_final[y, x] = tp
             out_last[y, x] = last[p]
-            out_median[y, x] = median[p]
+            out_median[y, x] = flatten_ids[start + median[p] - 1] if median[p] > 0 else -1
         out_tile_pairs[t] = pairs
 
 
@@ -189,6 +217,7 @@ def backward_kernel(
     conics,
     opacities,
     colors,
+    rows,
     tile_offsets,
     flatten_ids,
     width,
@@ -240,11 +269,16 @@ def backward_kernel(
         # Only pixels with a non-zero upstream gradient are kept (compacted to the front): the
         # others add exactly zero to every entry. Losses on sampled pixels (the joint phase's
         # cross-view render) thus pay for their pixels, not for the image.
+        # row_first[r]: the compacted index of the first kept pixel on tile row r or below
+        # (compaction keeps the order, so a span of rows stays one contiguous range).
+        row_first = np.empty(th + 1, np.uint64)
         max_last = 0
         n_act = 0
         pairs = 0
         for q in range(n_pix):
             ly = q // tw
+            if q == ly * tw:
+                row_first[ly] = n_act
             y = y0 + ly
             x = x0 + q - ly * tw
             va = v_alpha[y, x]
@@ -270,6 +304,7 @@ def backward_kernel(
             # render . d = (sum of w c + T_final bg) . d; the T_final terms of dL/dalpha:
             # d(T_final)/d(alpha_i) = -T_final / (1 - alpha_i) for the background and alpha.
             rest[p] = rd - va * t_final[y, x]
+        row_first[th] = n_act
         out_tile_pairs[t] = pairs
         if max_last == 0:
             continue
@@ -295,7 +330,12 @@ def backward_kernel(
             cb = conics[gid, 1]
             cc = conics[gid, 2]
             op = opacities[gid]
+            r0, r1 = row_span(rows, gid, y0, th)
+            c0 = row_first[r0] if r1 > r0 else np.uint64(0)
+            c1 = row_first[r1] if r1 > r0 else np.uint64(0)
+            e32 = np.int32(e)  # int32 against last: int64 compares cost packs
             weight = weights[n_used]
+            weight[:] = zero  # the pixels off the span
             cd_e = col_dot[e % BLOCK]
             alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             g_mx = zero
@@ -304,11 +344,12 @@ def backward_kernel(
             g_b = zero
             g_c = zero
             g_o = zero
-            for p in range(n_act):
+            for i in range(c1 - c0):
+                p = c0 + np.uint64(i)  # unsigned (row_span)
                 dx = px[p] - mx
                 dy = py[p] - my
                 _, g, alpha = _eval_alpha(dx, dy, ca, cb, cc, op, half, alpha_max, alpha_min, zero)
-                alpha = alpha if e < last[p] else zero
+                alpha = alpha if e32 < last[p] else zero
                 alpha_sum += alpha
                 one_m = one - alpha
                 v = op * g

@@ -51,6 +51,8 @@ from gsffs.render.kernels_common import (
     composite,
     fexp,
     gather_rows,
+    latest,
+    row_span,
     tile_box,
     write_channel_grads,
 )
@@ -165,6 +167,7 @@ def _tile_rays(rays_x, rays_y, x0, y0, tw, n_pix, rx, ry):
 def forward_kernel(
     geom,
     bounds,
+    rows,
     opacities,
     colors,
     background,
@@ -234,8 +237,6 @@ def forward_kernel(
         acc = np.zeros((n_pix, n_ch), dtype)
         last = np.zeros(n_pix, np.int32)
         med_pos = np.zeros(n_pix, np.int32)
-        med_id = np.full(n_pix, -1, np.int32)
-        med_t = np.zeros(n_pix, dtype)
         nx = np.zeros(n_pix, dtype)
         ny = np.zeros(n_pix, dtype)
         nz = np.zeros(n_pix, dtype)
@@ -267,30 +268,37 @@ def forward_kernel(
             if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
                 pairs += n_active
                 continue
+            # An entry with an empty span still takes its (zero) row in the block: the
+            # blocks' sums stay bit-identical to walking every pixel.
+            r0, r1 = row_span(rows, gid, y0, th)
+            p0, p1 = r0 * np.uint64(tw), max(r0, r1) * np.uint64(tw)
             weight = weights[n_used]
             gids[n_used] = gid
             n_used += 1
-            for p in range(n_pix):
+            weight[:] = zero  # the pixels off the span
+            for i in range(p1 - p0):
+                p = p0 + np.uint64(i)  # unsigned (row_span)
                 d0, d1, d2, _, _, _, _, _, _, _, t, _, _, alpha = _ray_eval(
                     rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
                 )
                 t_before = trans[p]
-                t_after, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
-                w = t_before * alpha if blend else zero
+                _, blend, term = composite(t_before, alpha, active[p], t_min, zero, one)
+                # Arithmetic updates, no `x[p] = v if c else x[p]` (see kernels_common); the
+                # median's id and depth are read from its list position after the walk.
+                blended = one if blend else zero
+                terminated = one if term else zero
+                w = blended * (t_before * alpha)
                 weight[p] = w
-                trans[p] = t_after if blend else t_before
-                is_med = blend & (t_before > half)
-                med_pos[p] = jj if is_med else med_pos[p]
-                med_id[p] = gid if is_med else med_id[p]
-                med_t[p] = t if is_med else med_t[p]
+                trans[p] = t_before * (one - blended * alpha)
+                med_pos[p] = latest(med_pos[p], jj, blend & (t_before > half))
                 ts = t if blend else one
                 m = ndc * (one - near / ts)
                 # Distortion is invariant to shifting every m of a pixel: measure m from the
                 # pixel's first blended Gaussian, so float32 does not cancel ~m^2 terms.
                 m = m - m_ref
-                last[p] = jj if blend else last[p]
-                active[p] = zero if term else active[p]
-                n_term += one if term else zero
+                last[p] = latest(last[p], jj, blend)
+                active[p] = active[p] * (one - terminated)
+                n_term += terminated
                 # Geometry channels; w = 0 leaves them unchanged (ts keeps 1/t finite).
                 n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
                 wn = -w * inv_len
@@ -325,13 +333,21 @@ def forward_kernel(
             out_normal[y, x, 1] = ny[p]
             out_normal[y, x, 2] = nz[p]
             out_depth[y, x] = dep[p]
-            out_median_depth[y, x] = med_t[p]
+            med_id = np.int32(-1)
+            med_t = zero
+            if med_pos[p] > 0:
+                med_id = np.int32(flatten_ids[start + med_pos[p] - 1])
+                med_t = _ray_eval(
+                    rx[p], ry[p], _load(geom, med_id), opacities[med_id], half,
+                    alpha_max, alpha_min, near, zero, one,
+                )[10]  # fmt: skip
+            out_median_depth[y, x] = med_t
             out_distortion[y, x] = dist[p]
             out_d1[y, x] = dist1[p]
             out_d2[y, x] = dist2[p]
             out_last[y, x] = last[p]
             out_median_pos[y, x] = med_pos[p]
-            out_median[y, x] = med_id[p]
+            out_median[y, x] = med_id
         out_tile_pairs[tile] = pairs
 
 
@@ -339,6 +355,7 @@ def forward_kernel(
 def backward_kernel(
     geom,
     bounds,
+    rows,
     opacities,
     colors,
     background,
@@ -362,13 +379,15 @@ def backward_kernel(
     v_depth,
     v_median_depth,
     v_distortion,
+    channel_grads,
     out_entry_grads,
     out_written,
 ):
     """Back-to-front gradients, one tile per ``prange`` iteration.
 
     ``v_*`` are the gradients of the raw forward outputs (alpha = 1 - T_final, depth =
-    sum w t, distortion raw). ``out_entry_grads`` [M, 21 + C] receives per intersection
+    sum w t, distortion raw). ``out_entry_grads`` [M, 21 + C] (or [M, 21] where
+    ``channel_grads`` is False: no dL/dcolour, e.g. pose refinement) receives per intersection
     entry its Gaussian's gradient summed over the tile's pixels; as in the EWA kernel, only
     the rows of entries that reach a pixel are written, and flagged in ``out_written`` [M].
     """
@@ -446,18 +465,23 @@ def backward_kernel(
         lo = max_last  # the first entry of the current block (none yet)
         for jl in range(max_last - 1, -1, -1):
             if jl < lo:  # the next block, back to front: the last one's dL/dcolour first
-                write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)
+                if channel_grads:
+                    write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)
                 n_used = 0
                 lo = max(0, jl + 1 - BLOCK)
                 ids = flatten_ids[start + lo : start + jl + 1]
                 col_dot = np.dot(gather_rows(colors, ids, jl + 1 - lo), dout.T)
             j = start + jl
             gid = flatten_ids[j]
-            if _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
+            r0, r1 = row_span(rows, gid, y0, th)
+            p0, p1 = r0 * np.uint64(tw), r1 * np.uint64(tw)
+            if p1 <= p0 or _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
                 continue
             g = _load(geom, gid)
             op = opacities[gid]
+            jl32 = np.int32(jl)  # int32 against last / mpos: int64 compares cost packs
             weight = weights[n_used]
+            weight[:] = zero  # the pixels off the span
             gc_e = col_dot[jl - lo]
             alpha_sum = zero  # a float sum: integer reductions stop vectorisation
             s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = zero  # W
@@ -467,11 +491,12 @@ def backward_kernel(
             g_o = zero
             # One pass per entry: a pixel the entry does not blend (alpha 0) leaves T, S and
             # every sum unchanged, so an entry that blends nowhere is simply not written.
-            for p in range(n_pix):
+            for i in range(p1 - p0):
+                p = p0 + np.uint64(i)  # unsigned (row_span)
                 d0, d1, d2, e0, e1, e2, dx, dy, b, ainv, t, q, gv, alpha = _ray_eval(
                     rx[p], ry[p], g, op, half, alpha_max, alpha_min, near, zero, one
                 )
-                alpha = alpha if jl < last[p] else zero
+                alpha = alpha if jl32 < last[p] else zero
                 alpha_sum += alpha
                 on = alpha > zero
                 n0, n1, n2, inv_len = _normal(g, d0, d1, d2, eps, one)
@@ -502,7 +527,7 @@ def backward_kernel(
                 g_o += d_v * gv
                 d_pow = d_v * v
                 d_t = w * (vdep[p] + two * (m * at - dd1) * dm_dt * dv_dist)
-                d_t += vmed[p] if jl + 1 == mpos[p] else zero
+                d_t += vmed[p] if jl32 + 1 == mpos[p] else zero
                 d_t = d_t if on else zero
                 # normal -> M r: d(-n/len)/dn = -(I - nn^T/len^2)/len
                 wv0 = w * vnx[p]
@@ -571,4 +596,50 @@ def backward_kernel(
             out_entry_grads[j, 18] = b1
             out_entry_grads[j, 19] = b2
             out_entry_grads[j, 20] = g_o
-        write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)
+        if channel_grads:
+            write_channel_grads(out_entry_grads, N_GRAD_FIXED, weights, used, n_used, dout)
+
+
+@njit(parallel=True, cache=True)
+def ray_bounds_kernel(geom, opacities, margin_x, margin_y, slack, out):
+    """``gof.ray_bounds_reference`` per Gaussian in float64 (that function states the maths):
+    out [N, 4] = (rx0, rx1, ry0, ry1)."""
+    for n in prange(geom.shape[0]):
+        g = geom[n]
+        w00, w01, w02 = np.float64(g[0]), np.float64(g[1]), np.float64(g[2])
+        w10, w11, w12 = np.float64(g[3]), np.float64(g[4]), np.float64(g[5])
+        w20, w21, w22 = np.float64(g[6]), np.float64(g[7]), np.float64(g[8])
+        k00, k01 = np.float64(g[9]), np.float64(g[10])
+        k10, k11 = np.float64(g[11]), np.float64(g[12])
+        k20, k21 = np.float64(g[13]), np.float64(g[14])
+        ux, uy = np.float64(g[15]), np.float64(g[16])
+        tau = 2.0 * (math.log(max(255.0 * np.float64(opacities[n]), 1e-300)) + slack)
+        # c0 = W (u, 1); A = K^T K - tau W2^T W2; v = W2^T c0
+        c00 = w00 * ux + w01 * uy + w02
+        c01 = w10 * ux + w11 * uy + w12
+        c02 = w20 * ux + w21 * uy + w22
+        a00 = (k00 * k00 + k10 * k10 + k20 * k20) - tau * (w00 * w00 + w10 * w10 + w20 * w20)
+        a01 = (k00 * k01 + k10 * k11 + k20 * k21) - tau * (w00 * w01 + w10 * w11 + w20 * w21)
+        a11 = (k01 * k01 + k11 * k11 + k21 * k21) - tau * (w01 * w01 + w11 * w11 + w21 * w21)
+        det = a00 * a11 - a01 * a01
+        pd = (a00 > 0.0) and (a11 > 0.0) and (det > 1e-9 * a00 * a11)
+        if not tau > 0.0:  # never reaches 1/255: empty
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3] = np.inf, -np.inf, np.inf, -np.inf
+            continue
+        det_s = det if pd else 1.0
+        i00, i01, i11 = a11 / det_s, -a01 / det_s, a00 / det_s
+        v0 = w00 * c00 + w10 * c01 + w20 * c02
+        v1 = w01 * c00 + w11 * c01 + w21 * c02
+        px = tau * (i00 * v0 + i01 * v1)
+        py = tau * (i01 * v0 + i11 * v1)
+        vav = i00 * v0 * v0 + 2.0 * i01 * v0 * v1 + i11 * v1 * v1
+        h = max(tau * (c00 * c00 + c01 * c01 + c02 * c02) + tau * tau * vav, 0.0)
+        ex = math.sqrt(max(h * i00, 0.0)) * (1.0 + 1e-6) + margin_x
+        ey = math.sqrt(max(h * i11, 0.0)) * (1.0 + 1e-6) + margin_y
+        cx, cy = ux + px, uy + py
+        b0, b1, b2, b3 = cx - ex, cx + ex, cy - ey, cy + ey
+        finite = math.isfinite(b0) and math.isfinite(b1) and math.isfinite(b2) and math.isfinite(b3)
+        if pd and finite:
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3] = b0, b1, b2, b3
+        else:  # camera inside or beside the ellipsoid (a hyperbola): everything
+            out[n, 0], out[n, 1], out[n, 2], out[n, 3] = -np.inf, np.inf, -np.inf, np.inf
