@@ -11,7 +11,13 @@ import torch
 from gsffs.geometry.se3 import se3_exp
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import bin_gaussians, project_gaussians, rasterize
-from gsffs.render.gof import gof_ray_params, rasterize_gof, ray_bounds, ray_bounds_reference
+from gsffs.render.gof import (
+    gof_ray_params,
+    gof_ray_params_reference,
+    rasterize_gof,
+    ray_bounds,
+    ray_bounds_reference,
+)
 from gsffs.render.reference import GOF_FAR, GOF_NEAR, pixel_rays, rasterize_gof_reference
 
 FIELDS = ("render", "alpha", "depth", "median_depth", "normal", "distortion")
@@ -105,6 +111,63 @@ def test_params_reproduce_gof_definitions():
     torch.testing.assert_close(t_ours, t_gof, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(power_ours, power_gof, rtol=1e-7, atol=1e-6)
     torch.testing.assert_close(normal_ours, normal_gof, rtol=1e-9, atol=1e-9)
+
+
+def test_pose_only_params_match_the_reference_and_its_pose_gradient():
+    """Where no Gaussian input needs a gradient, gof_ray_params runs the numba kernel: its
+    numbers and their gradient to the pose equal the torch reference's in float64 (a
+    Gaussian at camera z = 0 included); in float32, closer to the float64 values of the same
+    inputs than the reference's float32 arithmetic; with the Gaussians needing gradients it
+    is the reference (they receive them)."""
+    means, quats, scales, _, _ = make_scene(300, 1, seed=4)
+    means[0] = torch.tensor([0.3, 0.2, 0.0], dtype=torch.float64)
+    base = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.05, -0.1, 0.02], dtype=torch.float64))
+    w = torch.randn(300, 20, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def run(fn, *gaussians):
+        xi = torch.tensor([0.01, -0.02, 0.03, 0.05, 0.02, -0.04], dtype=base.dtype)
+        xi.requires_grad_(True)
+        params = fn(*gaussians, se3_exp(xi) @ base)
+        (params * w.to(params.dtype)).sum().backward()
+        return params.detach(), xi.grad
+
+    fast, fast_grad = run(gof_ray_params, means, quats, scales)
+    ref, ref_grad = run(gof_ray_params_reference, means, quats, scales)
+    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(fast_grad, ref_grad, rtol=1e-10, atol=1e-8)
+
+    single = [x.float() for x in (means, quats, scales)]
+    base = base.float()
+    fast32, grad32 = run(gof_ray_params, *single)
+    ref32, _ = run(gof_ray_params_reference, *single)
+    xi = torch.tensor([0.01, -0.02, 0.03, 0.05, 0.02, -0.04])
+    truth = gof_ray_params_reference(*(x.double() for x in single), (se3_exp(xi) @ base).double())
+    scale = truth.abs() + 1e-3
+    err_fast = float(((fast32.double() - truth).abs() / scale).max())
+    err_ref = float(((ref32.double() - truth).abs() / scale).max())
+    assert err_fast < 1e-6 and err_fast < err_ref / 10, (err_fast, err_ref)
+    torch.testing.assert_close(
+        grad32.double(), ref_grad, rtol=1e-3, atol=1e-3 * float(ref_grad.abs().max())
+    )
+
+    leaves = [x.clone().requires_grad_(True) for x in (means, quats, scales)]
+    gof_ray_params(*leaves, base.double()).sum().backward()
+    assert all(x.grad is not None and bool(x.grad.abs().sum() > 0) for x in leaves)
+
+
+def test_background_gradient_with_constant_channels():
+    """The background's gradient does not depend on whether the channels need one."""
+    means, quats, scales, opac, channels = make_scene(200, 3, seed=6)
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)
+    grads = []
+    for backend in ("numba", "reference"):
+        leaf = bg.clone().requires_grad_(True)
+        maps = _gof(means, quats, scales, opac, channels, torch.eye(4, dtype=torch.float64),
+                    backend=backend, background=leaf)  # fmt: skip
+        (maps.render * torch.arange(3.0, dtype=torch.float64)).sum().backward()
+        grads.append(leaf.grad)
+    assert grads[0] is not None and float(grads[1].abs().sum()) > 0
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("with_bg", [False, True])

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from gsffs.geometry.so3 import quat_to_matrix
 from gsffs.render import kernels_gof as G
+from gsffs.render import kernels_projection as KP
 from gsffs.render.binning import TileBins
 from gsffs.render.kernels_common import as_numpy, entry_buffers, sum_entries
 from gsffs.render.output import GofMaps
@@ -39,13 +40,68 @@ from gsffs.render.reference import (
 )
 from gsffs.threads import kernel_threads
 
-__all__ = ["N_PARAMS", "gof_ray_params", "ray_bounds", "ray_bounds_reference", "rasterize_gof"]
+__all__ = [
+    "N_PARAMS",
+    "gof_ray_params",
+    "gof_ray_params_reference",
+    "ray_bounds",
+    "ray_bounds_reference",
+    "rasterize_gof",
+]
 
 SCALE_EPS2 = 1e-7  # GoF: S^-2 = 1 / (s^2 + 1e-7)
 N_PARAMS = G.N_PARAMS
 
 
 def gof_ray_params(
+    means: Tensor, quats: Tensor, scales: Tensor, viewmat: Tensor, eps: float = 1e-6
+) -> Tensor:
+    """Per-Gaussian ray-space numbers [N, 20] for a world-to-camera ``viewmat`` [4, 4]
+    (:func:`gof_ray_params_reference` defines them).
+
+    Where no Gaussian input needs a gradient (pose refinement, plain renders), a numba
+    kernel computes them in float64 with a hand-written gradient to ``viewmat`` alone
+    (``kernels_gof.ray_params_kernel``: ~10x less time than the batched torch ops and their
+    autograd on a 66k-Gaussian scene); otherwise the torch reference, differentiable in all.
+    """
+    tensors = (means, quats, scales, viewmat)
+    gaussians_need_grad = torch.is_grad_enabled() and any(
+        x.requires_grad for x in (means, quats, scales)
+    )
+    if gaussians_need_grad or any(x.device.type != "cpu" for x in tensors):
+        return gof_ray_params_reference(means, quats, scales, viewmat, eps)
+    return _RayParamsPose.apply(means, quats, scales, viewmat, eps)
+
+
+class _RayParamsPose(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmat, eps):
+        arrays = [np.ascontiguousarray(as_numpy(x)) for x in (means, quats, scales)]
+        view = np.ascontiguousarray(as_numpy(viewmat.to(means.dtype)))
+        out = np.empty((means.shape[0], N_PARAMS), arrays[0].dtype)
+        G.ray_params_kernel(*arrays, view, SCALE_EPS2, eps, out)
+        ctx.inputs = (*arrays, view, eps, viewmat.dtype)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, v_params):
+        if not ctx.needs_input_grad[3]:
+            return None, None, None, None, None
+        means, quats, scales, view, eps, view_dtype = ctx.inputs
+        n = means.shape[0]
+        rows = np.empty((KP.N_VIEW, n), np.float64)
+        v = np.ascontiguousarray(as_numpy(v_params))
+        G.ray_params_pose_backward(means, quats, scales, view, SCALE_EPS2, eps, v, rows)
+        partial = np.empty(((n + KP.CHUNK - 1) // KP.CHUNK, KP.N_VIEW), np.float64)
+        KP.view_chunk_sums(rows, 0.0, partial)
+        total = partial.sum(0)  # numpy: sequential over the fixed chunks (deterministic)
+        grad = torch.zeros(4, 4, dtype=torch.float64)
+        grad[:3, :3] = torch.from_numpy(total[:9].reshape(3, 3))
+        grad[:3, 3] = torch.from_numpy(total[9:])
+        return None, None, None, grad.to(view_dtype), None
+
+
+def gof_ray_params_reference(
     means: Tensor, quats: Tensor, scales: Tensor, viewmat: Tensor, eps: float = 1e-6
 ) -> Tensor:
     """Per-Gaussian ray-space numbers [N, 20] for a world-to-camera ``viewmat`` [4, 4].

@@ -643,3 +643,198 @@ def ray_bounds_kernel(geom, opacities, margin_x, margin_y, slack, out):
             out[n, 0], out[n, 1], out[n, 2], out[n, 3] = b0, b1, b2, b3
         else:  # camera inside or beside the ellipsoid (a hyperbola): everything
             out[n, 0], out[n, 1], out[n, 2], out[n, 3] = -np.inf, np.inf, -np.inf, np.inf
+
+
+@njit(inline="always")
+def _view64(v):
+    """A viewmat's rotation (row-major) and translation in float64, one flat 12-tuple."""
+    return (
+        np.float64(v[0, 0]), np.float64(v[0, 1]), np.float64(v[0, 2]),
+        np.float64(v[1, 0]), np.float64(v[1, 1]), np.float64(v[1, 2]),
+        np.float64(v[2, 0]), np.float64(v[2, 1]), np.float64(v[2, 2]),
+        np.float64(v[0, 3]), np.float64(v[1, 3]), np.float64(v[2, 3]),
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def _ray_frame(m0, m1, m2, q0, q1, q2, q3, s0, s1, s2, rot, trans, eps2):
+    """One Gaussian's W (9, row-major), R_q (9), o (3) and mu (3) in float64, one flat tuple
+    (see ``ray_params_kernel``)."""
+    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    w, x, y, z = q0 / qn, q1 / qn, q2 / qn, q3 / qn
+    rq = (
+        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
+    )  # fmt: skip
+    mu0 = rot[0] * m0 + rot[1] * m1 + rot[2] * m2 + trans[0]
+    mu1 = rot[3] * m0 + rot[4] * m1 + rot[5] * m2 + trans[1]
+    mu2 = rot[6] * m0 + rot[7] * m1 + rot[8] * m2 + trans[2]
+    si0 = 1.0 / math.sqrt(s0 * s0 + eps2)
+    si1 = 1.0 / math.sqrt(s1 * s1 + eps2)
+    si2 = 1.0 / math.sqrt(s2 * s2 + eps2)
+    # W[i, c] = s_inv_i (R_view R_q)[c, i]: row i is axis i in the camera frame over its scale.
+    w00 = si0 * (rot[0] * rq[0] + rot[1] * rq[3] + rot[2] * rq[6])
+    w01 = si0 * (rot[3] * rq[0] + rot[4] * rq[3] + rot[5] * rq[6])
+    w02 = si0 * (rot[6] * rq[0] + rot[7] * rq[3] + rot[8] * rq[6])
+    w10 = si1 * (rot[0] * rq[1] + rot[1] * rq[4] + rot[2] * rq[7])
+    w11 = si1 * (rot[3] * rq[1] + rot[4] * rq[4] + rot[5] * rq[7])
+    w12 = si1 * (rot[6] * rq[1] + rot[7] * rq[4] + rot[8] * rq[7])
+    w20 = si2 * (rot[0] * rq[2] + rot[1] * rq[5] + rot[2] * rq[8])
+    w21 = si2 * (rot[3] * rq[2] + rot[4] * rq[5] + rot[5] * rq[8])
+    w22 = si2 * (rot[6] * rq[2] + rot[7] * rq[5] + rot[8] * rq[8])
+    o0 = -(w00 * mu0 + w01 * mu1 + w02 * mu2)
+    o1 = -(w10 * mu0 + w11 * mu1 + w12 * mu2)
+    o2 = -(w20 * mu0 + w21 * mu1 + w22 * mu2)
+    # One flat tuple (nested ones trip numba's array analysis in the prange loops).
+    return (
+        w00, w01, w02, w10, w11, w12, w20, w21, w22,
+        rq[0], rq[1], rq[2], rq[3], rq[4], rq[5], rq[6], rq[7], rq[8],
+        o0, o1, o2, mu0, mu1, mu2,
+    )  # fmt: skip
+
+
+@njit(parallel=True, cache=True)
+def ray_params_kernel(means, quats, scales, viewmat, eps2, eps, out):
+    """``gof.gof_ray_params_reference`` per Gaussian, in float64, written to ``out`` [N, 20]
+    (the inputs' dtype): W, K = the first two columns of [o]_x W, u, B = W^T o."""
+    v = _view64(viewmat)
+    rot = (v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8])
+    trans = (v[9], v[10], v[11])
+    for n in prange(means.shape[0]):
+        f = _ray_frame(
+            np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2]),
+            np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]),
+            np.float64(quats[n, 3]), np.float64(scales[n, 0]), np.float64(scales[n, 1]),
+            np.float64(scales[n, 2]), rot, trans, eps2,
+        )  # fmt: skip
+        w00, w01, w02, w10, w11, w12, w20, w21, w22 = (
+            f[0],
+            f[1],
+            f[2],
+            f[3],
+            f[4],
+            f[5],
+            f[6],
+            f[7],
+            f[8],
+        )
+        o0, o1, o2, mu0, mu1, mu2 = f[18], f[19], f[20], f[21], f[22], f[23]
+        out[n, 0], out[n, 1], out[n, 2] = w00, w01, w02
+        out[n, 3], out[n, 4], out[n, 5] = w10, w11, w12
+        out[n, 6], out[n, 7], out[n, 8] = w20, w21, w22
+        # K[:, j] = o x W[:, j] (column j of W), stored row-major [3, 2]
+        out[n, 9] = o1 * w20 - o2 * w10
+        out[n, 11] = o2 * w00 - o0 * w20
+        out[n, 13] = o0 * w10 - o1 * w00
+        out[n, 10] = o1 * w21 - o2 * w11
+        out[n, 12] = o2 * w01 - o0 * w21
+        out[n, 14] = o0 * w11 - o1 * w01
+        z = mu2 if abs(mu2) > eps else 1.0
+        out[n, 15] = mu0 / z
+        out[n, 16] = mu1 / z
+        out[n, 17] = w00 * o0 + w10 * o1 + w20 * o2
+        out[n, 18] = w01 * o0 + w11 * o1 + w21 * o2
+        out[n, 19] = w02 * o0 + w12 * o1 + w22 * o2
+
+
+@njit(parallel=True, cache=True)
+def ray_params_pose_backward(means, quats, scales, viewmat, eps2, eps, v_params, out_rows):
+    """The viewmat gradient of ``ray_params_kernel`` per Gaussian: ``out_rows`` [12, N]
+    (dL/dR row-major, then dL/dt), float64; summed over Gaussians by the caller in a fixed
+    order (``kernels_projection.view_chunk_sums``)."""
+    v = _view64(viewmat)
+    rot = (v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8])
+    trans = (v[9], v[10], v[11])
+    for n in prange(means.shape[0]):
+        m0, m1, m2 = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
+        s0, s1, s2 = np.float64(scales[n, 0]), np.float64(scales[n, 1]), np.float64(scales[n, 2])
+        f = _ray_frame(
+            m0, m1, m2, np.float64(quats[n, 0]), np.float64(quats[n, 1]),
+            np.float64(quats[n, 2]), np.float64(quats[n, 3]), s0, s1, s2, rot, trans, eps2,
+        )  # fmt: skip
+        g = v_params[n]
+        w00, w01, w02, w10, w11, w12, w20, w21, w22 = (
+            f[0],
+            f[1],
+            f[2],
+            f[3],
+            f[4],
+            f[5],
+            f[6],
+            f[7],
+            f[8],
+        )
+        rq = (f[9], f[10], f[11], f[12], f[13], f[14], f[15], f[16], f[17])
+        o0, o1, o2, mu0, mu1, mu2 = f[18], f[19], f[20], f[21], f[22], f[23]
+        b0, b1, b2 = np.float64(g[17]), np.float64(g[18]), np.float64(g[19])
+        # B_c = sum_i W[i, c] o_i: dL/dW[i, c] += dB_c o_i, dL/do_i += sum_c W[i, c] dB_c
+        d00, d01, d02 = (
+            np.float64(g[0]) + b0 * o0,
+            np.float64(g[1]) + b1 * o0,
+            np.float64(g[2]) + b2 * o0,
+        )
+        d10, d11, d12 = (
+            np.float64(g[3]) + b0 * o1,
+            np.float64(g[4]) + b1 * o1,
+            np.float64(g[5]) + b2 * o1,
+        )
+        d20, d21, d22 = (
+            np.float64(g[6]) + b0 * o2,
+            np.float64(g[7]) + b1 * o2,
+            np.float64(g[8]) + b2 * o2,
+        )
+        do0 = w00 * b0 + w01 * b1 + w02 * b2
+        do1 = w10 * b0 + w11 * b1 + w12 * b2
+        do2 = w20 * b0 + w21 * b1 + w22 * b2
+        # K[:, j] = o x W[:, j] (k = dL/dK[:, j]): dL/do += W[:, j] x k, dL/dW[:, j] += k x o
+        k0, k1, k2 = np.float64(g[9]), np.float64(g[11]), np.float64(g[13])
+        do0 += w10 * k2 - w20 * k1
+        do1 += w20 * k0 - w00 * k2
+        do2 += w00 * k1 - w10 * k0
+        d00 += k1 * o2 - k2 * o1
+        d10 += k2 * o0 - k0 * o2
+        d20 += k0 * o1 - k1 * o0
+        k0, k1, k2 = np.float64(g[10]), np.float64(g[12]), np.float64(g[14])
+        do0 += w11 * k2 - w21 * k1
+        do1 += w21 * k0 - w01 * k2
+        do2 += w01 * k1 - w11 * k0
+        d01 += k1 * o2 - k2 * o1
+        d11 += k2 * o0 - k0 * o2
+        d21 += k0 * o1 - k1 * o0
+        # o_i = -sum_c W[i, c] mu_c
+        dmu0 = -(w00 * do0 + w10 * do1 + w20 * do2)
+        dmu1 = -(w01 * do0 + w11 * do1 + w21 * do2)
+        dmu2 = -(w02 * do0 + w12 * do1 + w22 * do2)
+        d00, d01, d02 = d00 - do0 * mu0, d01 - do0 * mu1, d02 - do0 * mu2
+        d10, d11, d12 = d10 - do1 * mu0, d11 - do1 * mu1, d12 - do1 * mu2
+        d20, d21, d22 = d20 - do2 * mu0, d21 - do2 * mu1, d22 - do2 * mu2
+        # u = mu_xy / z (the reference divides by 1 where |mu_z| <= eps)
+        du0, du1 = np.float64(g[15]), np.float64(g[16])
+        if abs(mu2) > eps:
+            dmu0 += du0 / mu2
+            dmu1 += du1 / mu2
+            dmu2 -= (du0 * mu0 + du1 * mu1) / (mu2 * mu2)
+        else:
+            dmu0 += du0
+            dmu1 += du1
+        # W[i, c] = s_inv_i sum_k R[c, k] Rq[k, i]: dL/dR[c, k] = sum_i s_inv_i dW[i, c] Rq[k, i];
+        # mu = R m + t: dL/dR[c, k] += dmu_c m_k, dL/dt = dmu
+        si0 = 1.0 / math.sqrt(s0 * s0 + eps2)
+        si1 = 1.0 / math.sqrt(s1 * s1 + eps2)
+        si2 = 1.0 / math.sqrt(s2 * s2 + eps2)
+        e00, e01, e02 = si0 * d00, si0 * d01, si0 * d02  # s_inv_i dW[i, c]
+        e10, e11, e12 = si1 * d10, si1 * d11, si1 * d12
+        e20, e21, e22 = si2 * d20, si2 * d21, si2 * d22
+        out_rows[0, n] = e00 * rq[0] + e10 * rq[1] + e20 * rq[2] + dmu0 * m0
+        out_rows[1, n] = e00 * rq[3] + e10 * rq[4] + e20 * rq[5] + dmu0 * m1
+        out_rows[2, n] = e00 * rq[6] + e10 * rq[7] + e20 * rq[8] + dmu0 * m2
+        out_rows[3, n] = e01 * rq[0] + e11 * rq[1] + e21 * rq[2] + dmu1 * m0
+        out_rows[4, n] = e01 * rq[3] + e11 * rq[4] + e21 * rq[5] + dmu1 * m1
+        out_rows[5, n] = e01 * rq[6] + e11 * rq[7] + e21 * rq[8] + dmu1 * m2
+        out_rows[6, n] = e02 * rq[0] + e12 * rq[1] + e22 * rq[2] + dmu2 * m0
+        out_rows[7, n] = e02 * rq[3] + e12 * rq[4] + e22 * rq[5] + dmu2 * m1
+        out_rows[8, n] = e02 * rq[6] + e12 * rq[7] + e22 * rq[8] + dmu2 * m2
+        out_rows[9, n] = dmu0
+        out_rows[10, n] = dmu1
+        out_rows[11, n] = dmu2
