@@ -1,8 +1,8 @@
 """Localization configuration: the refinement schedule and its named profiles.
 
 ``cpu`` (the default): L-BFGS, 20 coarse + up to 30 fine iterations (the fine level ends on
-its convergence test), 15-22 s per fox query on a 2-core CPU with GoF renders, 7-8 s with
-EWA ones (benchmarks/results/localization_fox*.md); about the same errors as the
+its convergence test), 7-10 s per fox query on a 2-core CPU with GoF renders
+(benchmarks/results/localization_fox.md); about the same errors as the
 paper's Adam schedule in 2.6x fewer renders (benchmarks/results/refinement_feature.md,
 refinement_privacy.md). ``7scenes``,
 ``cambridge``, ``indoor6``: the paper's Adam steps and learning rates per dataset (appendix

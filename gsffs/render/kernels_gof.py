@@ -694,6 +694,17 @@ def _ray_frame(m0, m1, m2, q0, q1, q2, q3, s0, s1, s2, rot, trans, eps2):
     )  # fmt: skip
 
 
+@njit(inline="always")
+def _gaussian_frame(means, quats, scales, n, rot, trans, eps2):
+    """``_ray_frame`` of Gaussian ``n`` of the [N, 3] / [N, 4] arrays."""
+    return _ray_frame(
+        np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2]),
+        np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]),
+        np.float64(quats[n, 3]), np.float64(scales[n, 0]), np.float64(scales[n, 1]),
+        np.float64(scales[n, 2]), rot, trans, eps2,
+    )  # fmt: skip
+
+
 @njit(parallel=True, cache=True)
 def ray_params_kernel(means, quats, scales, viewmat, eps2, eps, out):
     """``gof.gof_ray_params_reference`` per Gaussian, in float64, written to ``out`` [N, 20]
@@ -702,24 +713,10 @@ def ray_params_kernel(means, quats, scales, viewmat, eps2, eps, out):
     rot = (v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8])
     trans = (v[9], v[10], v[11])
     for n in prange(means.shape[0]):
-        f = _ray_frame(
-            np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2]),
-            np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]),
-            np.float64(quats[n, 3]), np.float64(scales[n, 0]), np.float64(scales[n, 1]),
-            np.float64(scales[n, 2]), rot, trans, eps2,
-        )  # fmt: skip
-        w00, w01, w02, w10, w11, w12, w20, w21, w22 = (
-            f[0],
-            f[1],
-            f[2],
-            f[3],
-            f[4],
-            f[5],
-            f[6],
-            f[7],
-            f[8],
-        )
-        o0, o1, o2, mu0, mu1, mu2 = f[18], f[19], f[20], f[21], f[22], f[23]
+        (
+            w00, w01, w02, w10, w11, w12, w20, w21, w22, _, _, _, _, _, _, _, _, _,
+            o0, o1, o2, mu0, mu1, mu2,
+        ) = _gaussian_frame(means, quats, scales, n, rot, trans, eps2)  # fmt: skip
         out[n, 0], out[n, 1], out[n, 2] = w00, w01, w02
         out[n, 3], out[n, 4], out[n, 5] = w10, w11, w12
         out[n, 6], out[n, 7], out[n, 8] = w20, w21, w22
@@ -747,26 +744,13 @@ def ray_params_pose_backward(means, quats, scales, viewmat, eps2, eps, v_params,
     rot = (v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8])
     trans = (v[9], v[10], v[11])
     for n in prange(means.shape[0]):
+        (
+            w00, w01, w02, w10, w11, w12, w20, w21, w22, rq0, rq1, rq2, rq3, rq4, rq5, rq6, rq7,
+            rq8, o0, o1, o2, mu0, mu1, mu2,
+        ) = _gaussian_frame(means, quats, scales, n, rot, trans, eps2)  # fmt: skip
         m0, m1, m2 = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
         s0, s1, s2 = np.float64(scales[n, 0]), np.float64(scales[n, 1]), np.float64(scales[n, 2])
-        f = _ray_frame(
-            m0, m1, m2, np.float64(quats[n, 0]), np.float64(quats[n, 1]),
-            np.float64(quats[n, 2]), np.float64(quats[n, 3]), s0, s1, s2, rot, trans, eps2,
-        )  # fmt: skip
         g = v_params[n]
-        w00, w01, w02, w10, w11, w12, w20, w21, w22 = (
-            f[0],
-            f[1],
-            f[2],
-            f[3],
-            f[4],
-            f[5],
-            f[6],
-            f[7],
-            f[8],
-        )
-        rq = (f[9], f[10], f[11], f[12], f[13], f[14], f[15], f[16], f[17])
-        o0, o1, o2, mu0, mu1, mu2 = f[18], f[19], f[20], f[21], f[22], f[23]
         b0, b1, b2 = np.float64(g[17]), np.float64(g[18]), np.float64(g[19])
         # B_c = sum_i W[i, c] o_i: dL/dW[i, c] += dB_c o_i, dL/do_i += sum_c W[i, c] dB_c
         d00, d01, d02 = (
@@ -826,15 +810,15 @@ def ray_params_pose_backward(means, quats, scales, viewmat, eps2, eps, v_params,
         e00, e01, e02 = si0 * d00, si0 * d01, si0 * d02  # s_inv_i dW[i, c]
         e10, e11, e12 = si1 * d10, si1 * d11, si1 * d12
         e20, e21, e22 = si2 * d20, si2 * d21, si2 * d22
-        out_rows[0, n] = e00 * rq[0] + e10 * rq[1] + e20 * rq[2] + dmu0 * m0
-        out_rows[1, n] = e00 * rq[3] + e10 * rq[4] + e20 * rq[5] + dmu0 * m1
-        out_rows[2, n] = e00 * rq[6] + e10 * rq[7] + e20 * rq[8] + dmu0 * m2
-        out_rows[3, n] = e01 * rq[0] + e11 * rq[1] + e21 * rq[2] + dmu1 * m0
-        out_rows[4, n] = e01 * rq[3] + e11 * rq[4] + e21 * rq[5] + dmu1 * m1
-        out_rows[5, n] = e01 * rq[6] + e11 * rq[7] + e21 * rq[8] + dmu1 * m2
-        out_rows[6, n] = e02 * rq[0] + e12 * rq[1] + e22 * rq[2] + dmu2 * m0
-        out_rows[7, n] = e02 * rq[3] + e12 * rq[4] + e22 * rq[5] + dmu2 * m1
-        out_rows[8, n] = e02 * rq[6] + e12 * rq[7] + e22 * rq[8] + dmu2 * m2
+        out_rows[0, n] = e00 * rq0 + e10 * rq1 + e20 * rq2 + dmu0 * m0
+        out_rows[1, n] = e00 * rq3 + e10 * rq4 + e20 * rq5 + dmu0 * m1
+        out_rows[2, n] = e00 * rq6 + e10 * rq7 + e20 * rq8 + dmu0 * m2
+        out_rows[3, n] = e01 * rq0 + e11 * rq1 + e21 * rq2 + dmu1 * m0
+        out_rows[4, n] = e01 * rq3 + e11 * rq4 + e21 * rq5 + dmu1 * m1
+        out_rows[5, n] = e01 * rq6 + e11 * rq7 + e21 * rq8 + dmu1 * m2
+        out_rows[6, n] = e02 * rq0 + e12 * rq1 + e22 * rq2 + dmu2 * m0
+        out_rows[7, n] = e02 * rq3 + e12 * rq4 + e22 * rq5 + dmu2 * m1
+        out_rows[8, n] = e02 * rq6 + e12 * rq7 + e22 * rq8 + dmu2 * m2
         out_rows[9, n] = dmu0
         out_rows[10, n] = dmu1
         out_rows[11, n] = dmu2
