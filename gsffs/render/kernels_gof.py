@@ -695,6 +695,15 @@ def _ray_frame(m0, m1, m2, q0, q1, q2, q3, s0, s1, s2, rot, trans, eps2):
 
 
 @njit(inline="always")
+def _cross_backward(a0, a1, a2, k0, k1, k2, o0, o1, o2):
+    """y = o x a with dL/dy = k: (dL/do = a x k, dL/da = k x o), one flat 6-tuple."""
+    return (
+        a1 * k2 - a2 * k1, a2 * k0 - a0 * k2, a0 * k1 - a1 * k0,
+        k1 * o2 - k2 * o1, k2 * o0 - k0 * o2, k0 * o1 - k1 * o0,
+    )  # fmt: skip
+
+
+@njit(inline="always")
 def _gaussian_frame(means, quats, scales, n, rot, trans, eps2):
     """``_ray_frame`` of Gaussian ``n`` of the [N, 3] / [N, 4] arrays."""
     return _ray_frame(
@@ -771,21 +780,15 @@ def ray_params_pose_backward(means, quats, scales, viewmat, eps2, eps, v_params,
         do0 = w00 * b0 + w01 * b1 + w02 * b2
         do1 = w10 * b0 + w11 * b1 + w12 * b2
         do2 = w20 * b0 + w21 * b1 + w22 * b2
-        # K[:, j] = o x W[:, j] (k = dL/dK[:, j]): dL/do += W[:, j] x k, dL/dW[:, j] += k x o
-        k0, k1, k2 = np.float64(g[9]), np.float64(g[11]), np.float64(g[13])
-        do0 += w10 * k2 - w20 * k1
-        do1 += w20 * k0 - w00 * k2
-        do2 += w00 * k1 - w10 * k0
-        d00 += k1 * o2 - k2 * o1
-        d10 += k2 * o0 - k0 * o2
-        d20 += k0 * o1 - k1 * o0
-        k0, k1, k2 = np.float64(g[10]), np.float64(g[12]), np.float64(g[14])
-        do0 += w11 * k2 - w21 * k1
-        do1 += w21 * k0 - w01 * k2
-        do2 += w01 * k1 - w11 * k0
-        d01 += k1 * o2 - k2 * o1
-        d11 += k2 * o0 - k0 * o2
-        d21 += k0 * o1 - k1 * o0
+        # K[:, j] = o x W[:, j], columns j = 0, 1
+        c0, c1, c2, e0, e1, e2 = _cross_backward(
+            w00, w10, w20, np.float64(g[9]), np.float64(g[11]), np.float64(g[13]), o0, o1, o2
+        )
+        do0, do1, do2, d00, d10, d20 = do0 + c0, do1 + c1, do2 + c2, d00 + e0, d10 + e1, d20 + e2
+        c0, c1, c2, e0, e1, e2 = _cross_backward(
+            w01, w11, w21, np.float64(g[10]), np.float64(g[12]), np.float64(g[14]), o0, o1, o2
+        )
+        do0, do1, do2, d01, d11, d21 = do0 + c0, do1 + c1, do2 + c2, d01 + e0, d11 + e1, d21 + e2
         # o_i = -sum_c W[i, c] mu_c
         dmu0 = -(w00 * do0 + w10 * do1 + w20 * do2)
         dmu1 = -(w01 * do0 + w11 * do1 + w21 * do2)
