@@ -4,8 +4,9 @@
 The GoF mode (Gaussian Opacity Fields' ray-Gaussian evaluation, docs/method.md §4; the
 semantics are written out in ``reference``, GoF section) in pieces:
 
-* :func:`gof_ray_params`: per Gaussian the 20 ray-space numbers the kernels read (plain
-  differentiable torch: gradients reach the Gaussians and the pose);
+* :func:`gof_ray_params`: per Gaussian the 20 ray-space numbers the kernels read (a numba
+  kernel with the pose's gradient where no Gaussian input needs one, else
+  :func:`gof_ray_params_reference`, differentiable torch);
 * :func:`ray_bounds`: per Gaussian a conservative ray-space box of its alpha >= 1/255 rays,
   so the kernels skip a tile's entry whose box misses the tile, and the tile's rows it
   misses (a numba kernel; :func:`ray_bounds_reference` in torch states the maths);
@@ -61,8 +62,9 @@ def gof_ray_params(
 
     Where no Gaussian input needs a gradient (pose refinement, plain renders), a numba
     kernel computes them in float64 with a hand-written gradient to ``viewmat`` alone
-    (``kernels_gof.ray_params_kernel``: ~10x less time than the batched torch ops and their
-    autograd on a 66k-Gaussian scene); otherwise the torch reference, differentiable in all.
+    (``kernels_gof.ray_params_kernel``: ~10 ms forward + pose gradient on the 66k-Gaussian
+    fox scene, where the batched torch ops and their autograd took ~30 ms); otherwise the
+    torch reference, differentiable in all.
     """
     tensors = (means, quats, scales, viewmat)
     gaussians_need_grad = torch.is_grad_enabled() and any(

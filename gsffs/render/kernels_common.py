@@ -8,6 +8,7 @@ module holds what the two share:
 * :func:`composite`: one front-to-back compositing step of a pixel (transmittance update and
   the termination test, which forward and backward must agree on bit for bit), and
   :func:`latest`, the select-free update of a pixel's list positions;
+* :func:`row_span`: the rows of a tile a list entry can reach (the pixel loop's bounds);
 * the channel stage: a pixel blends a Gaussian's whole channel vector with one weight, so
   per tile the channels are matrix products (``np.dot``, BLAS) of the entries' weights over
   the tile's pixels and the entries' channel rows (:func:`gather_rows`,

@@ -56,6 +56,7 @@ from gsffs.render.kernels_common import (
     tile_box,
     write_channel_grads,
 )
+from gsffs.render.kernels_projection import _matmul3, _quat_matrix, _unit_quat
 
 # Index of each constant in the ``consts`` array handed to the kernels.
 (
@@ -144,8 +145,8 @@ def _misses(bounds, gid, rx_lo, rx_hi, ry_lo, ry_hi):
 
     ``bounds`` [N, 4] float64 (rx0, rx1, ry0, ry1) from ``gof.ray_bounds``: a skipped entry
     has alpha 0 at every pixel of the tile anyway, so skipping changes no output (it still
-    counts as tested pairs). Only whole entries are skipped: restricting the pixel loops
-    defeats the vectorisation (measured 3x slower in the EWA kernels).
+    counts as tested pairs). The rows of a tile an entry misses are skipped by
+    ``kernels_common.row_span``.
     """
     return (
         (bounds[gid, 1] < rx_lo)
@@ -660,13 +661,9 @@ def _view64(v):
 def _ray_frame(m0, m1, m2, q0, q1, q2, q3, s0, s1, s2, rot, trans, eps2):
     """One Gaussian's W (9, row-major), R_q (9), o (3) and mu (3) in float64, one flat tuple
     (see ``ray_params_kernel``)."""
-    qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    w, x, y, z = q0 / qn, q1 / qn, q2 / qn, q3 / qn
-    rq = (
-        1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y),
-    )  # fmt: skip
+    _, w, x, y, z = _unit_quat(q0, q1, q2, q3)
+    rq = _quat_matrix(w, x, y, z, 1.0, 2.0)
+    rcg = _matmul3(rot, rq)  # the Gaussian's axes (columns) in the camera frame
     mu0 = rot[0] * m0 + rot[1] * m1 + rot[2] * m2 + trans[0]
     mu1 = rot[3] * m0 + rot[4] * m1 + rot[5] * m2 + trans[1]
     mu2 = rot[6] * m0 + rot[7] * m1 + rot[8] * m2 + trans[2]
@@ -674,15 +671,9 @@ def _ray_frame(m0, m1, m2, q0, q1, q2, q3, s0, s1, s2, rot, trans, eps2):
     si1 = 1.0 / math.sqrt(s1 * s1 + eps2)
     si2 = 1.0 / math.sqrt(s2 * s2 + eps2)
     # W[i, c] = s_inv_i (R_view R_q)[c, i]: row i is axis i in the camera frame over its scale.
-    w00 = si0 * (rot[0] * rq[0] + rot[1] * rq[3] + rot[2] * rq[6])
-    w01 = si0 * (rot[3] * rq[0] + rot[4] * rq[3] + rot[5] * rq[6])
-    w02 = si0 * (rot[6] * rq[0] + rot[7] * rq[3] + rot[8] * rq[6])
-    w10 = si1 * (rot[0] * rq[1] + rot[1] * rq[4] + rot[2] * rq[7])
-    w11 = si1 * (rot[3] * rq[1] + rot[4] * rq[4] + rot[5] * rq[7])
-    w12 = si1 * (rot[6] * rq[1] + rot[7] * rq[4] + rot[8] * rq[7])
-    w20 = si2 * (rot[0] * rq[2] + rot[1] * rq[5] + rot[2] * rq[8])
-    w21 = si2 * (rot[3] * rq[2] + rot[4] * rq[5] + rot[5] * rq[8])
-    w22 = si2 * (rot[6] * rq[2] + rot[7] * rq[5] + rot[8] * rq[8])
+    w00, w01, w02 = si0 * rcg[0], si0 * rcg[3], si0 * rcg[6]
+    w10, w11, w12 = si1 * rcg[1], si1 * rcg[4], si1 * rcg[7]
+    w20, w21, w22 = si2 * rcg[2], si2 * rcg[5], si2 * rcg[8]
     o0 = -(w00 * mu0 + w01 * mu1 + w02 * mu2)
     o1 = -(w10 * mu0 + w11 * mu1 + w12 * mu2)
     o2 = -(w20 * mu0 + w21 * mu1 + w22 * mu2)
