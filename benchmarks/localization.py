@@ -217,6 +217,7 @@ def benchmark(args: argparse.Namespace) -> dict:
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.localize.search import view_spacing_deg
     from gsffs.localize.structure import StructureConfig
+    from gsffs.model.query_nets import QueryNets
     from gsffs.model.scene_file import MapViews, export_private, load_model
 
     t_start = time.perf_counter()
@@ -284,7 +285,9 @@ def benchmark(args: argparse.Namespace) -> dict:
     ]
     # The privacy pipeline as deployed starts from its own retrieval, which reads no image of
     # the map (label maps rendered from the private scene): its row and the refinement from it.
-    private_loc = Localizer(load_model(private_path), scene, "privacy", cfg)
+    # the client's part, the query nets, turns each query image into label maps
+    private_nets = QueryNets.load(storage["nets_path"])
+    private_loc = Localizer(load_model(private_path), scene, "privacy", cfg, nets=private_nets)
     t0 = time.perf_counter()
     label_starts = initial_poses(private_loc, queries)
     wall = time.perf_counter() - t0
@@ -310,7 +313,15 @@ def benchmark(args: argparse.Namespace) -> dict:
         run_starts = label_starts if name.endswith("label retrieval") else starts
         t0 = time.perf_counter()
         poses, recs = localize_queries(
-            loc, queries, run_starts, args.workers, {**worker_args, "model": str(model_path)}
+            loc,
+            queries,
+            run_starts,
+            args.workers,
+            {
+                **worker_args,
+                "model": str(model_path),
+                "nets": storage["nets_path"] if mode == "privacy" else None,
+            },
         )
         wall = time.perf_counter() - t0
         stem = f"poses_{mode}" + ("_label_retrieval" if run_starts is label_starts else "")

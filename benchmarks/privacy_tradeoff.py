@@ -51,6 +51,7 @@ def localize_private(run: Path, levels: list[str], out: Path, threads: int) -> d
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.evaluate import evaluate_poses
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
+    from gsffs.model.query_nets import QueryNets, nets_path
     from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 
     out.mkdir(parents=True, exist_ok=True)
@@ -59,7 +60,9 @@ def localize_private(run: Path, levels: list[str], out: Path, threads: int) -> d
     private_file = out / f"{_slug(repo_relative(run))}_private.safetensors"
     export_private(model, private_file, MapViews.from_scene(scene), levels=levels)
     private = PrivateScene.load(private_file)
-    loc = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=threads)
+    nets = QueryNets.load(nets_path(private_file))
+    cfg = LOCALIZE_PROFILES["cpu"]
+    loc = Localizer(private, scene, "privacy", cfg, n_threads=threads, nets=nets)
     queries = scene.split("query")
     t0 = time.perf_counter()
     starts = initial_poses(loc, queries)

@@ -317,7 +317,7 @@ def bad_requests(url: str, token: str, other: str, body: dict, limit: int) -> li
     return out
 
 
-def upload_sizes(private, scene, indices: list[int]) -> dict:
+def upload_sizes(nets, scene, indices: list[int]) -> dict:
     """Bytes a client uploads per query (the localize request: label maps as PNG, intrinsics)
     against the image it keeps: its file on disk, and a JPEG (quality 90) at its native size
     and at the working resolution the labels are computed at. Medians over ``indices``."""
@@ -331,7 +331,7 @@ def upload_sizes(private, scene, indices: list[int]) -> dict:
     rows = []
     for i in indices:
         image = scene.load_image(i)
-        q = query_labels(private.encoders, image, scene.cameras[i], scene.names[i])
+        q = query_labels(nets.encoders, image, scene.cameras[i], scene.names[i])
         body = json.dumps(localize_request(q.labels, q.num_classes, q.camera, q.name)).encode()
 
         def jpeg(img: Image.Image) -> int:
@@ -356,7 +356,7 @@ def upload_sizes(private, scene, indices: list[int]) -> dict:
         "queries": len(rows),
         "native_size": list(native_size),
         "working_size": [scene.cameras[indices[0]].width, scene.cameras[indices[0]].height],
-        "num_classes": private.num_classes,
+        "num_classes": nets.num_classes,
         "median_bytes": med,
         "request_vs_jpeg_native": med["request"] / med["jpeg_native"],
         "request_vs_jpeg_working": med["request"] / med["jpeg_working"],
@@ -398,6 +398,7 @@ def run(tmp: Path) -> None:
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
     from gsffs.localize.query import query_labels
+    from gsffs.model.query_nets import QueryNets, nets_path
     from gsffs.model.scene_file import PrivateScene
     from gsffs.service.config import ServeConfig
     from gsffs.service.fanout import localize_queries_ray
@@ -412,21 +413,24 @@ def run(tmp: Path) -> None:
         scenes = tmp / "scenes"
         scenes.mkdir()
         (scenes / "room.safetensors").symlink_to(Path(args.private).resolve())
+        (scenes / "room.nets.safetensors").symlink_to(nets_path(args.private).resolve())
         private_path, data = scenes / "room.safetensors", Path(args.data)
     else:
         private_path, data = build_scene(tmp)
     # a second scene id (the same file) for the "another scene's token" case
     (private_path.parent / "annex.safetensors").symlink_to(private_path.resolve())
+    (private_path.parent / "annex.nets.safetensors").symlink_to(nets_path(private_path).resolve())
     tokens = {"room": secrets.token_urlsafe(24), "annex": secrets.token_urlsafe(24)}
     (tmp / "tokens.json").write_text(json.dumps(tokens))
     (tmp / "tokens.json").chmod(0o600)
     private = PrivateScene.load(private_path)
+    nets = QueryNets.load(nets_path(private_path))  # what each client holds
     scene = load_scene(data, downscale=private.downscale)
     cfg_loc = LOCALIZE_PROFILES["cpu"]
 
     # what clients send: the label maps of every image (queries and mapping views alike)
     labels = [
-        query_labels(private.encoders, scene.load_image(i), scene.cameras[i], scene.names[i])
+        query_labels(nets.encoders, scene.load_image(i), scene.cameras[i], scene.names[i])
         for i in range(len(scene))
     ]
     bodies = [
@@ -512,7 +516,7 @@ def run(tmp: Path) -> None:
     service.stop()  # Serve too (this service started it)
 
     # fan-out of the query set (every image) through the deployment, beside in-process
-    loc = Localizer(private, scene, "privacy", cfg_loc, n_threads=1)
+    loc = Localizer(private, scene, "privacy", cfg_loc, n_threads=1, nets=nets)
     idx = list(range(len(scene)))
     starts = initial_poses(loc, idx)
     t0 = time.perf_counter()
@@ -524,9 +528,9 @@ def run(tmp: Path) -> None:
     fan_same = all(np.allclose(got[n], want[n], atol=1e-9) for n in want)
     ray.shutdown()
 
-    uploads = {"benchmark scene": upload_sizes(private, scene, list(range(len(scene))))}
+    uploads = {"benchmark scene": upload_sizes(nets, scene, list(range(len(scene))))}
     if args.upload_private:
-        real = PrivateScene.load(args.upload_private)
+        real = QueryNets.load(nets_path(args.upload_private))
         real_scene = load_scene(args.upload_data, downscale=real.downscale)
         uploads[Path(args.upload_data).name] = upload_sizes(
             real, real_scene, real_scene.split("query") or list(range(len(real_scene)))

@@ -63,6 +63,7 @@ def job(layout: str, seed: int) -> dict:
     from gsffs.data import load_scene
     from gsffs.localize.config import LOCALIZE_PROFILES
     from gsffs.localize.pipeline import Localizer
+    from gsffs.model.query_nets import QueryNets, nets_path
     from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
     from gsffs.train.config import TRAIN_PROFILES
     from gsffs.train.trainer import Trainer
@@ -80,10 +81,14 @@ def job(layout: str, seed: int) -> dict:
         model = SceneModel.load(root / "run")
         export_private(model, root / "private.safetensors")
         private = PrivateScene.load(root / "private.safetensors")
+        nets = QueryNets.load(nets_path(root / "private.safetensors"))
         means = private.means.double().numpy()
         row = {"layout": layout, "seed": seed, "train_seconds": train_s}
         for mode, rep in (("feature", model), ("privacy", private)):
-            loc = Localizer(rep, scene, mode, LOCALIZE_PROFILES["cpu"], n_threads=1)
+            cfg_loc = LOCALIZE_PROFILES["cpu"]
+            loc = Localizer(
+                rep, scene, mode, cfg_loc, n_threads=1, nets=nets if rep is private else None
+            )
             trials = syn.perturbed_trials(loc, scene)
             errors = ("r_before", "t_before", "r_after", "t_after")
             med = {k: float(np.median([t[k] for t in trials])) for k in errors}

@@ -503,6 +503,13 @@ def _localize_arguments(p: argparse.ArgumentParser) -> None:
         "--mode", default=None, choices=MODES, help="default: feature (privacy with --query-labels)"
     )
     p.add_argument(
+        "--nets",
+        default=None,
+        metavar="FILE",
+        help="privacy mode with a private scene and query images: its query-side nets (default: "
+        "NAME.nets.safetensors beside the private scene NAME.safetensors)",
+    )
+    p.add_argument(
         "--profile",
         default="cpu",
         choices=list(LOCALIZE_PROFILES),
@@ -577,7 +584,8 @@ def localize(args: argparse.Namespace) -> int:
         localize_queries,
     )
     from gsffs.localize.retrieval import read_pairs
-    from gsffs.model.scene_file import load_model
+    from gsffs.model.query_nets import QueryNets, nets_path
+    from gsffs.model.scene_file import PrivateScene, load_model
     from gsffs.outputs import check_output_file
 
     out = Path(args.out)
@@ -585,7 +593,15 @@ def localize(args: argparse.Namespace) -> int:
     json_file = out.with_suffix(".json")
     if len({out, init_file, json_file}) < 3:
         raise InputError("the pose file must not end in .json: the timing JSON goes beside it", out)
-    inputs = [args.model, args.data, args.images, args.pairs, args.init_poses, args.query_labels]
+    inputs = [
+        args.model,
+        args.data,
+        args.images,
+        args.pairs,
+        args.init_poses,
+        args.query_labels,
+        args.nets,
+    ]
     for path, what in ((out, "pose file"), (init_file, "initial-pose file"), (json_file, "JSON")):
         check_output_file(path, inputs, what=what)
     mode = args.mode or ("privacy" if args.query_labels else "feature")
@@ -603,6 +619,11 @@ def localize(args: argparse.Namespace) -> int:
     if args.data is None and not args.query_labels:
         raise InputError("give --data (the scene with the query images) or --query-labels")
     model = load_model(args.model)
+    nets = None
+    if args.nets is not None and not isinstance(model, PrivateScene):
+        raise InputError("--nets goes with a private scene (a full model has its own nets)")
+    if isinstance(model, PrivateScene) and not args.query_labels:
+        nets = QueryNets.load(args.nets or nets_path(model.path))  # the client's part
     downscale = model.downscale if args.downscale is None else args.downscale
     scene = None
     if args.data is not None:
@@ -621,12 +642,13 @@ def localize(args: argparse.Namespace) -> int:
         "model": str(args.model),
         "data": str(args.data),
         "query_labels": str(args.query_labels),
+        "nets": None if nets is None else str(nets.path),
     }
     poses: dict[str, object] = {}
     records: dict[str, dict] = {}
     if args.resume:
         poses, records = _finished_queries(out, json_file, settings)
-    localizer = Localizer(model, scene, mode, cfg)
+    localizer = Localizer(model, scene, mode, cfg, nets=nets)
     pairs = init = None
     if args.pairs:
         if scene is None:
@@ -714,6 +736,7 @@ def localize(args: argparse.Namespace) -> int:
                 args.workers,
                 {
                     "model": str(args.model),
+                    "nets": None if nets is None else str(nets.path),
                     "data": str(args.data),
                     "format": args.format,
                     "downscale": downscale,
@@ -806,7 +829,12 @@ def _finished_queries(out: Path, json_file: Path, settings: dict) -> tuple[dict,
 
 
 def _query_labels_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="private scene, run folder or scene file")
+    p.add_argument(
+        "--model",
+        required=True,
+        help="the scene's query nets (NAME.nets.safetensors from gsffs export-private), its "
+        "private scene (the nets file beside it is read), a run folder or scene file",
+    )
     p.add_argument("--data", required=True, help="scene with the query images")
     _add_format_option(p)
     p.add_argument("--split", default="query", help="queries: the images of this split")
@@ -823,15 +851,13 @@ def _query_labels_arguments(p: argparse.ArgumentParser) -> None:
 def query_labels_cmd(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
     from gsffs.localize.query import query_labels, save_query_labels
-    from gsffs.model.scene_file import load_model
+    from gsffs.model.scene_file import load_query_nets
     from gsffs.outputs import check_output_folder
     from gsffs.train.nvs import output_stems
 
     check_output_folder(args.out, inputs=[args.model, args.data, args.images])
-    model = load_model(args.model)
-    if model.encoders is None:
-        raise InputError("this model has no query-side nets (train the joint phase)", args.model)
-    downscale = model.downscale if args.downscale is None else args.downscale
+    nets = load_query_nets(args.model)
+    downscale = nets.downscale if args.downscale is None else args.downscale
     scene = load_scene(args.data, format=args.format, downscale=downscale)
     queries = _query_indices(scene, args)
     stems = output_stems([scene.names[i] for i in queries])
@@ -839,7 +865,7 @@ def query_labels_cmd(args: argparse.Namespace) -> int:
         path = Path(args.out) / f"{stems[scene.names[i]]}.labels.safetensors"
         image, cam = scene.load_image(i), scene.cameras[i]
         mask = scene.load_mask(i) if scene.has_masks else None  # masked pixels: IGNORE_LABEL
-        q = query_labels(model.encoders, image, cam, scene.names[i], list(model.levels), mask)
+        q = query_labels(nets.encoders, image, cam, scene.names[i], nets.levels, mask)
         save_query_labels(path, q)
     print(f"wrote the label maps of {len(queries)} queries to {args.out}")
     return 0
@@ -847,8 +873,16 @@ def query_labels_cmd(args: argparse.Namespace) -> int:
 
 def _export_private_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="run folder or its model/scene.safetensors")
-    p.add_argument("--out", required=True, help="private scene file to write (.safetensors)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="private scene file to write (NAME.safetensors: geometry and labels, what a server "
+        "keeps); its query-side nets, what clients run, go to NAME.nets.safetensors",
+    )
+    p.add_argument(
+        "--nets", default=None, metavar="FILE", help="write the query-side nets here instead"
+    )
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.add_argument(
         "--data",
         default=None,
@@ -877,14 +911,17 @@ def _export_private_arguments(p: argparse.ArgumentParser) -> None:
 )
 def export_private_cmd(args: argparse.Namespace) -> int:
     from gsffs.data import load_scene
+    from gsffs.model.query_nets import nets_path
     from gsffs.model.scene_file import MapViews, export_private, resolve_model_path
     from gsffs.outputs import check_output_file
 
-    check_output_file(
-        args.out, inputs=[resolve_model_path(args.model)], force=args.force, what="private scene"
-    )
-    if Path(args.out).suffix != ".safetensors":
-        raise InputError("a private scene file must end in .safetensors", args.out)
+    nets = Path(args.nets) if args.nets else nets_path(args.out)
+    inputs = [resolve_model_path(args.model)]
+    check_output_file(args.out, inputs=inputs, force=args.force, what="private scene")
+    check_output_file(nets, inputs=[*inputs, Path(args.out)], force=args.force, what="nets file")
+    for path in (Path(args.out), nets):
+        if path.suffix != ".safetensors":
+            raise InputError("a scene file must end in .safetensors", path)
     model = full_model(args.model, "gsffs export-private")
     views = None
     if not args.no_views:
@@ -896,15 +933,16 @@ def export_private_cmd(args: argparse.Namespace) -> int:
                 args.model,
             )
         views = MapViews.from_scene(load_scene(data, format=args.format, downscale=model.downscale))
-    report = export_private(model, args.out, views, args.levels)
+    report = export_private(model, args.out, views, args.levels, nets)
     mib = 1024 * 1024
     print(
         f"private scene -> {args.out}: {report['num_gaussians']} Gaussians, "
         f"{report['private_scene_bytes'] / mib:.2f} MiB (geometry + labels "
         f"{report['private_geometry_and_labels_bytes'] / mib:.2f} MiB, mapping cameras "
-        f"{report['view_bytes'] / mib:.3f} MiB, encoders {report['encoder_bytes'] / mib:.2f} "
-        "MiB); "
-        f"full scene {report['full_scene_bytes'] / mib:.2f} MiB"
+        f"{report['view_bytes'] / mib:.3f} MiB); full scene "
+        f"{report['full_scene_bytes'] / mib:.2f} MiB\n"
+        f"query-side nets (for the clients, not the server) -> {nets}: "
+        f"{report['nets_bytes'] / mib:.2f} MiB"
     )
     return 0
 

@@ -120,45 +120,18 @@ def load_bundle(path: str | Path, scene: str | None = None) -> ClientNets:
     """A client bundle file, validated whole (metadata, encoder config, every tensor's
     shape and dtype) before the nets are built."""
     from gsffs.checkpoint import load_checkpoint
-    from gsffs.model.encoders import EncoderConfig
-    from gsffs.model.scene_file import ENCODER_RULES, LEVELS, encoders_from_config
-    from gsffs.model.validate import MetaSpec, Validator, above, at_least
+    from gsffs.model.query_nets import QueryNets
+    from gsffs.model.validate import MetaSpec
 
     path = Path(path)
     tensors, meta = load_checkpoint(path)
     if meta.get("kind") != BUNDLE_KIND:
         raise InputError(f"not a gsffs client bundle (kind={meta.get('kind')!r})", path)
-    v = Validator(path)
-    v.meta(
-        meta,
-        (
-            MetaSpec("wire", "int", rule=_known_wire_version),
-            MetaSpec("scene", "str"),
-            MetaSpec("encoders", "object"),
-            MetaSpec("levels", "list[str]"),
-            MetaSpec("num_classes", "int", rule=at_least(1)),
-            MetaSpec("coarse_stride", "int", rule=at_least(1)),
-            MetaSpec("downscale", "number", rule=above(0)),
-        ),
-    )
-    v.done()
-    if not meta["levels"] or any(lv not in LEVELS for lv in meta["levels"]):
-        v.add(f"metadata 'levels' must name some of {list(LEVELS)}, got {meta['levels']}")
-    if scene is not None and meta["scene"] != scene:
-        v.add(f"is the bundle of scene {meta['scene']!r}, not {scene!r}")
-    v.config(EncoderConfig, meta["encoders"], "encoders", ENCODER_RULES)
-    v.done()
-    specs = v.module("encoders.", lambda: encoders_from_config(meta["encoders"]), "encoders")
-    v.done()
-    v.tensors(tensors, specs, lambda names: f"holds tensors beyond the nets: {names[:5]}")
-    enc = {k[len("encoders.") :]: t for k, t in tensors.items()}
-    encoders = FeatureEncoders.from_tensors(meta["encoders"], enc).eval()
-    if encoders.coarse_stride != meta["coarse_stride"]:
-        raise InputError(
-            f"the nets' coarse stride is {encoders.coarse_stride}, the metadata says "
-            f"{meta['coarse_stride']}",
-            path,
-        )
+    if scene is not None and meta.get("scene") != scene:
+        raise InputError(f"is the bundle of scene {meta.get('scene')!r}, not {scene!r}", path)
+    bundle_meta = (MetaSpec("wire", "int", rule=_known_wire_version), MetaSpec("scene", "str"))
+    nets = QueryNets.from_tensors(tensors, meta, path, BUNDLE_KIND, bundle_meta)
+    encoders = nets.encoders
     etag = bundle_digest(tensors, meta)
     return ClientNets(
         meta["scene"],

@@ -27,6 +27,7 @@ from gsffs.geometry import write_poses
 from gsffs.localize.config import LOCALIZE_PROFILES
 from gsffs.localize.evaluate import evaluate_poses, markdown_table, plot_cumulative
 from gsffs.localize.pipeline import Localizer, initial_poses, localize_queries
+from gsffs.model.query_nets import QueryNets, nets_path
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.nvs import render_split
@@ -58,6 +59,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     private_path = out / "private_scene.safetensors"
     storage = export_private(model, private_path, MapViews.from_scene(scene))
     private = PrivateScene.load(private_path)
+    nets = QueryNets.load(storage["nets_path"])  # the client's part: query image -> labels
 
     say("[demo] 4/5 localizing the queries (retrieval, then refinement)")
     queries = scene.split("query")
@@ -66,8 +68,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     distance = scene.scale_facts()["median_camera_distance"]
     reports, timings = {}, {}
     starts = None
-    for mode, rep in (("feature", model), ("privacy", private)):
-        localizer = Localizer(rep, scene, mode, loc_cfg)
+    for mode, rep, rep_nets in (("feature", model, None), ("privacy", private, nets)):
+        localizer = Localizer(rep, scene, mode, loc_cfg, nets=rep_nets)
         if starts is None:
             starts = initial_poses(localizer, queries)
             init = {scene.names[i]: starts[i][0] for i in queries}
@@ -94,8 +96,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         "",
         f"model sizes: full scene {storage['full_scene_bytes'] / mib:.2f} MiB; private scene "
         f"{storage['private_scene_bytes'] / mib:.2f} MiB (geometry + labels "
-        f"{storage['private_geometry_and_labels_bytes'] / mib:.2f} MiB, query-side encoders "
-        f"{storage['encoder_bytes'] / mib:.2f} MiB); {storage['num_gaussians']} Gaussians",
+        f"{storage['private_geometry_and_labels_bytes'] / mib:.2f} MiB; its query-side nets, "
+        f"for the clients, {storage['nets_bytes'] / mib:.2f} MiB apart); "
+        f"{storage['num_gaussians']} Gaussians",
         f"training: {train_s:.0f} s; total: {time.perf_counter() - t_start:.0f} s",
     ]
     text = "\n".join(lines)
@@ -140,12 +143,13 @@ def warm_up(progress: bool = True) -> float:
         model = SceneModel.load(root / "run")
         export_private(model, root / "private.safetensors", MapViews.from_scene(scene))
         private = PrivateScene.load(root / "private.safetensors")
+        nets = QueryNets.load(nets_path(root / "private.safetensors"))
         steps = {"coarse_steps": 2, "fine_steps": 2, "photometric_steps": 2, "search": "off"}
         loc_cfg = apply_overrides(LOCALIZE_PROFILES["cpu"], steps)
         i = scene.split("query")[0]
         for mode, rep in (("feature", model), ("privacy", private), ("photometric", model)):
             say(f"[warm-up] localizing a query ({mode})")
-            localizer = Localizer(rep, scene, mode, loc_cfg)
+            localizer = Localizer(rep, scene, mode, loc_cfg, nets=nets if rep is private else None)
             localizer.localize(i, initial_poses(localizer, [i])[i])
     seconds = time.perf_counter() - t0
     say(f"[warm-up] done in {seconds:.0f} s")

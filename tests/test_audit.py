@@ -17,7 +17,7 @@ from gsffs.audit.config import AUDIT_PROFILES, DEFAULT_KINDS, INPUT_KINDS
 from gsffs.audit.inputs import split_views
 from gsffs.audit.inverter import UNetInverter, load_inverter, save_inverter, train_inverter
 from gsffs.audit.protocol import run_audit
-from gsffs.audit.storage import audit_private_file
+from gsffs.audit.storage import audit_nets_file, audit_private_file
 from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.cli import main
 from gsffs.configs import apply_overrides
@@ -25,6 +25,7 @@ from gsffs.data import load_scene
 from gsffs.data.synthetic_room import trajectory
 from gsffs.errors import InputError
 from gsffs.geometry import camera_center
+from gsffs.model.query_nets import nets_path
 from gsffs.model.scene_file import MapViews, SceneModel, export_private
 from gsffs.train.trainer import Trainer
 
@@ -133,9 +134,9 @@ def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
     clean = audit_private_file(path)
     assert clean["ok"], clean["problems"]
     assert clean["bytes_per_gaussian"] == 52  # 3 + 3 + 4 + 1 floats and 2 int32 labels
-    # every byte of the file is in a class: geometry, labels, views, encoders, the header
+    # every byte of the file is in a class: geometry, labels, views, the header; no nets
     classes = clean["byte_classes"]
-    assert set(classes) == {"geometry", "labels", "views", "encoders", "metadata"}
+    assert set(classes) == {"geometry", "labels", "views", "metadata"}
     assert sum(c["bytes"] for c in classes.values()) == path.stat().st_size
     assert classes["views"]["bytes"] == len(views) * (16 + 6) * 8
     assert classes["geometry"]["bytes"] == 44 * model.splats().means.shape[0]
@@ -150,10 +151,18 @@ def test_storage_audit_flags_what_a_private_file_must_not_hold(runs, tmp_path):
     colours = tampered("colours", {"sh_dc": full["gaussians.sh_dc"]})
     assert not colours["ok"] and colours["forbidden_tensors"] == ["sh_dc"]
     assert colours["byte_classes"]["other"]["bytes"] == full["gaussians.sh_dc"].numel() * 4
-    # An encoders.* name passes allowed_tensor; the encoder config check still catches it.
-    hidden = tampered("hidden", {"encoders.colours": full["gaussians.sh_dc"]})
-    assert not hidden["ok"] and not hidden["forbidden_tensors"]
-    assert any("encoder" in msg for msg in hidden["problems"])
+    # the query-side nets belong to the clients' file, not the map
+    nets_tensors, _ = load_checkpoint(nets_path(path))
+    with_nets = tampered("with_nets", nets_tensors)
+    assert not with_nets["ok"] and with_nets["forbidden_tensors"] == sorted(nets_tensors)
+    assert any("query-side nets" in msg for msg in with_nets["problems"])
+    assert audit_nets_file(nets_path(path))["ok"]
+    nets_with_colours = tmp_path / "nets_colours.safetensors"
+    nets_meta = load_checkpoint(nets_path(path))[1]
+    colour_tensors = {**nets_tensors, "sh_dc": full["gaussians.sh_dc"]}
+    save_checkpoint(nets_with_colours, colour_tensors, nets_meta)
+    bad_nets = audit_nets_file(nets_with_colours)
+    assert not bad_nets["ok"] and any("sh_dc" in msg for msg in bad_nets["problems"])
     soft = tampered("soft", {"labels.fine": torch.rand(meta["num_gaussians"], 6)})
     assert not soft["ok"]
     wrong_kind = tampered("kind", {}, {**meta, "kind": "gsffs.scene"})
@@ -224,19 +233,19 @@ def test_attacker_maps_are_in_the_target_scene_spaces(runs):
     from gsffs.audit.inputs import image_maps, view_maps
 
     model = SceneModel.load(runs[0])
-    private = model.private()
+    private, nets = model.private(), model.query_nets()
     scene = load_scene(model.meta["data"], downscale=model.downscale)
     other = load_scene(SceneModel.load(runs[1]).meta["data"], downscale=model.downscale)
     image = torch.from_numpy(other.load_image(0))
-    _, rendered = view_maps(model, private, scene, 0, list(INPUT_KINDS))
-    owned = image_maps(private, image, list(INPUT_KINDS))
+    _, rendered = view_maps(model, private, nets, scene, 0, list(INPUT_KINDS))
+    owned = image_maps(nets, image, list(INPUT_KINDS), private.levels)
     for kind in INPUT_KINDS:
         assert owned[kind].shape == rendered[kind].shape, kind
     assert torch.equal(owned["rgb"], image.permute(2, 0, 1))
     norms = owned["features"].reshape(2, -1, *image.shape[:2]).norm(dim=1)
     assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4)  # unit per pixel and level
-    same = image_maps(private, torch.from_numpy(scene.load_image(0)), ["segmentation"])
-    _, again = view_maps(model, private, scene, 0, ["segmentation"])
+    same = image_maps(nets, torch.from_numpy(scene.load_image(0)), ["segmentation"])
+    _, again = view_maps(model, private, nets, scene, 0, ["segmentation"])
     assert torch.equal(same["segmentation"], again["segmentation"])
 
 
@@ -282,9 +291,9 @@ def test_attack_without_the_target_nets_maps_through_another_scene(runs, tmp_pat
     used = []
     real = protocol.image_maps
 
-    def spy(private, image, kinds):
-        used.append(private.means.shape[0])  # the Gaussian count tells the scenes apart
-        return real(private, image, kinds)
+    def spy(nets, image, kinds, levels):
+        used.append(nets.path.name)  # the exported nets file of one held-out scene
+        return real(nets, image, kinds, levels)
 
     monkeypatch.setattr(protocol, "image_maps", spy)
     corpus = [SceneModel.load(runs[1]).meta["data"]]
@@ -292,12 +301,25 @@ def test_attack_without_the_target_nets_maps_through_another_scene(runs, tmp_pat
     with pytest.raises(InputError, match="two or more held-out runs"):
         run_audit([], [runs[0]], tmp_path / "one", cfg, progress=False, corpus=corpus)
     report = run_audit([], list(runs), tmp_path / "two", cfg, progress=False, corpus=corpus)
-    sizes = [SceneModel.load(r).private().means.shape[0] for r in runs]
-    assert sizes[0] != sizes[1]
     half = len(used) // 2
-    assert set(used[:half]) == {sizes[1]} and set(used[half:]) == {sizes[0]}
+    assert set(used[:half]) == {"run1.nets.safetensors"}
+    assert set(used[half:]) == {"run0.nets.safetensors"}
     assert "ANOTHER" in report["protocol"]["attack"]
     assert set(report["results"]) == {"run0", "run1"}
+    assert "labels_without_nets" not in report["results"]["run0"]  # it is that row already
+    # The default audit (the attacker holds the target's nets) reports the map-alone row as
+    # well, from the label inverters it trained anyway: the numbers of attacker_nets=other.
+    monkeypatch.setattr(protocol, "image_maps", real)
+    cfg = _tiny_cfg(kinds=["features", "labels"], num_examples=0)
+    both = run_audit([], list(runs), tmp_path / "both", cfg, progress=False, corpus=corpus)
+    for name in ("run0", "run1"):
+        alone = both["results"][name]["labels_without_nets"]
+        assert alone["psnr"] == pytest.approx(report["results"][name]["labels"]["psnr"], abs=1e-3)
+        assert alone["decoded_through"] == {"run0": "run1", "run1": "run0"}[name]
+    gap = both["summary"]["features"]["psnr"] - both["summary"]["labels_without_nets"]["psnr"]
+    assert both["label_without_nets_vs_feature_db"] == pytest.approx(gap)
+    assert both["comparison"]["map_alone"]["label_psnr_below_feature_db"] == pytest.approx(gap)
+    assert "The map alone" in (tmp_path / "both" / "audit.md").read_text()
 
 
 def test_command_without_scenes_builds_and_audits_the_room_family(tmp_path):

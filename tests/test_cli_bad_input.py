@@ -23,6 +23,7 @@ from synthetic import make_scene, one_line_error, run_cli, small_joint_config
 from gsffs import cli
 from gsffs.data import load_scene
 from gsffs.geometry import read_poses, write_poses
+from gsffs.model.query_nets import nets_path
 from gsffs.model.scene_file import PrivateScene, SceneModel, export_private
 from gsffs.train.nvs import output_stems
 from gsffs.train.trainer import Trainer
@@ -336,6 +337,31 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
     for argv, words in cases:
         rc, err = run_cli(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)
         one_line_error(rc, err, words)
+
+    # The map alone cannot turn query images into labels: that takes the clients' nets file,
+    # found beside the map (NAME.nets.safetensors) or named with --nets.
+    assert nets_path(private).is_file()
+    lone = tmp_path / "lone" / "served.safetensors"
+    lone.parent.mkdir()
+    lone.write_bytes(private.read_bytes())
+    on_images = ["localize", "--data", run["data"], "--mode", "privacy", *FAST]
+    rc, err = run_cli(capsys, *on_images, "--model", lone, "--out", tmp_path / "y.txt")
+    one_line_error(rc, err, "query nets file not found", str(nets_path(lone)))
+    with_nets = tmp_path / "with_nets.txt"
+    rc, err = run_cli(
+        capsys, *on_images, "--model", lone, "--nets", nets_path(private), "--out", with_nets
+    )
+    assert rc == 0, err
+    for name, w2c in read_poses(with_nets).items():
+        np.testing.assert_allclose(w2c, b[name], atol=1e-6)
+    rc, err = run_cli(
+        capsys, "query-labels", "--model", nets_path(private), "--data", run["data"],
+        "--out", tmp_path / "labels_from_nets",
+    )  # fmt: skip
+    assert rc == 0, err
+    again = load_query_labels(tmp_path / "labels_from_nets" / files[0].name)
+    for lv, m in q.labels.items():  # the nets file labels as the map's neighbour does
+        np.testing.assert_array_equal(again.labels[lv], m)
     rc, err = run_cli(
         capsys, "export-private", "--model", run["run"], "--out", tmp_path / "p.safetensors",
         "--data", tmp_path / "nowhere",

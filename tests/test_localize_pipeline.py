@@ -17,6 +17,7 @@ from gsffs.errors import InputError
 from gsffs.geometry.conventions import camera_center
 from gsffs.localize.config import LOCALIZE_PROFILES
 from gsffs.localize.pipeline import Localizer, localize_queries
+from gsffs.model.query_nets import QueryNets, nets_path
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, export_private
 from gsffs.train.config import TRAIN_PROFILES
 from gsffs.train.trainer import Trainer
@@ -64,6 +65,11 @@ def trained(tmp_path_factory, one_numba_thread):
     return scene, model, PrivateScene.load(root / "private.safetensors")
 
 
+def _nets(private: PrivateScene) -> QueryNets:
+    """The query-side nets export_private wrote beside the private map (the client's part)."""
+    return QueryNets.load(nets_path(private.path))
+
+
 def _errors(localizer: Localizer, scene):
     """Median rotation / translation error before and after refinement, over two random
     perturbations (5 deg, 8 % of the scene distance) of each query (six trials: the median of
@@ -87,7 +93,9 @@ def test_privacy_refinement_reduces_the_pose_error_3x(trained):
     """From the private file, cpu profile (L-BFGS, label smoothing 0.5): at least 3x closer in
     rotation and translation (four training seeds of this fixture: 9.5-11.7x / 11-14x)."""
     scene, _, private = trained
-    localizer = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
+    localizer = Localizer(
+        private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1, nets=_nets(private)
+    )
     (r0, t0), (r1, t1) = _errors(localizer, scene)
     assert r1 < r0 / 3 and t1 < t0 / 3, (r0, r1, t0, t1)
 
@@ -104,7 +112,8 @@ def test_the_search_converges_from_30_degrees(trained, mode, at_least):
     that ends farther off says so."""
     scene, model, private = trained
     cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search="always")
-    localizer = Localizer(model if mode == "feature" else private, scene, mode, cfg, n_threads=1)
+    rep, nets = (model, None) if mode == "feature" else (private, _nets(private))
+    localizer = Localizer(rep, scene, mode, cfg, n_threads=1, nets=nets)
     trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
     near = [_near(t, scene, 2.0, 0.02) for t in trials]
     assert sum(near) >= at_least, [(t["r_after"], t["info"]["status"]) for t in trials]
@@ -137,7 +146,8 @@ def test_a_refinement_that_did_not_converge_says_so(trained, mode):
     than any that did not."""
     scene, model, private = trained
     cfg = dataclasses.replace(LOCALIZE_PROFILES["cpu"], search="off")
-    localizer = Localizer(model if mode == "feature" else private, scene, mode, cfg, 1)
+    rep, nets = (model, None) if mode == "feature" else (private, _nets(private))
+    localizer = Localizer(rep, scene, mode, cfg, 1, nets=nets)
     trials = perturbed_trials(localizer, scene, deg=30.0, shift=0.1)
     trials += perturbed_trials(localizer, scene)  # 5 deg / 8 %
     far = [t for t in trials if not _near(t, scene, 5.0, 0.05)]
@@ -156,9 +166,29 @@ def test_private_file_and_in_memory_private_view_agree(trained):
     i = scene.split("query")[0]
     init = perturb_pose(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 7)
     cfg = LOCALIZE_PROFILES["cpu"]
-    a, _ = Localizer(private, scene, "privacy", cfg, n_threads=1).localize(i, [init])
+    a, _ = Localizer(private, scene, "privacy", cfg, n_threads=1, nets=_nets(private)).localize(
+        i, [init]
+    )
     b, _ = Localizer(model, scene, "privacy", cfg, n_threads=1).localize(i, [init])
     assert np.allclose(a.w2c, b.w2c, atol=1e-5)
+
+
+def test_a_private_map_localizes_images_only_with_its_own_nets(trained, tmp_path):
+    """The map holds no nets: a query image needs the client's nets file, and nets of another
+    labelling (other classes, another stride) are refused by name before any refinement."""
+    scene, model, private = trained
+    i = scene.split("query")[0]
+    no_nets = Localizer(private, scene, "privacy", SHORT, n_threads=1)
+    with pytest.raises(InputError, match="needs the scene's query nets"):
+        no_nets.localize(i, [scene.w2c[i]])
+    with pytest.raises(InputError, match="needs the scene's query nets"):
+        no_nets.retrieve(scene.load_image(i), 1)
+    wrong = model.query_nets()
+    wrong.num_classes += 1
+    with pytest.raises(InputError, match="not the map"):
+        Localizer(private, scene, "privacy", SHORT, nets=wrong)
+    with pytest.raises(InputError, match="brings its own"):
+        Localizer(model, scene, "privacy", SHORT, nets=_nets(private))
 
 
 def test_bad_modes_and_settings_are_refused(trained):
@@ -176,7 +206,9 @@ def test_progress_line_reports_each_levels_own_loss(trained, capsys):
     scene, _, private = trained
     i = scene.split("query")[0]
     init = perturb_pose(scene.w2c[i], 3.0, 0.03 * scene.scale_facts()["median_camera_distance"], 3)
-    loc = Localizer(private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1)
+    loc = Localizer(
+        private, scene, "privacy", LOCALIZE_PROFILES["cpu"], n_threads=1, nets=_nets(private)
+    )
     _, records = localize_queries(loc, [i], {i: [init]}, progress=True)
     err = capsys.readouterr().err.splitlines()
     line = [ln for ln in err if ln.startswith("[localize] 1/1") and "elapsed" in ln]
@@ -203,7 +235,7 @@ def test_privacy_localization_reads_no_image_of_the_map(trained, tmp_path):
         if delete:
             for i in scene_copy.split("mapping"):
                 Path(scene_copy.image_paths[i]).unlink()
-        loc = Localizer(private, scene_copy, "privacy", cfg, n_threads=1)
+        loc = Localizer(private, scene_copy, "privacy", cfg, n_threads=1, nets=_nets(private))
         queries = scene_copy.split("query")
         starts = initial_poses(loc, queries)
         results.append([loc.localize(i, starts[i])[0].w2c for i in queries])
@@ -222,10 +254,10 @@ def test_label_maps_are_what_the_client_sends(trained, tmp_path):
 
     scene, _, private = trained
     cfg = SHORT
-    loc = Localizer(private, scene, "privacy", cfg, n_threads=1)
+    loc = Localizer(private, scene, "privacy", cfg, n_threads=1, nets=_nets(private))
     centers = scene.centers
     for i in scene.split("query"):
-        q = query_labels(private.encoders, scene.load_image(i))
+        q = query_labels(_nets(private).encoders, scene.load_image(i))
         save_query_labels(tmp_path / "q.safetensors", q)
         back = load_query_labels(tmp_path / "q.safetensors")
         assert back.labels.keys() == q.labels.keys()
@@ -261,7 +293,9 @@ def test_the_private_file_alone_localizes_label_maps(trained, tmp_path):
     for i in queries:
         path = tmp_path / f"{i}.labels.safetensors"
         image = scene.load_image(i)
-        save_query_labels(path, query_labels(private.encoders, image, scene.cameras[i], "q/a.png"))
+        save_query_labels(
+            path, query_labels(_nets(private).encoders, image, scene.cameras[i], "q/a.png")
+        )
         q = load_query_labels(path)
         assert q.name == "q/a.png" and q.camera == scene.cameras[i]
         best, info = server.localize_labels(q)
@@ -296,7 +330,9 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
     cfg = SHORT
     server = Localizer(coarse, None, "privacy", cfg, n_threads=1)
     i = scene.split("query")[0]
-    q = query_labels(coarse.encoders, scene.load_image(i), scene.cameras[i], "q.png", coarse.levels)
+    q = query_labels(
+        _nets(coarse).encoders, scene.load_image(i), scene.cameras[i], "q.png", coarse.levels
+    )
     assert set(q.labels) == {"coarse"}
     best, _ = server.localize_labels(q)
     assert [lv["level"] for lv in best.levels if not lv["level"].startswith("search")] == ["coarse"]
@@ -345,9 +381,9 @@ def test_a_scene_s_masks_leave_their_pixels_out_of_every_level(trained, tmp_path
         )(w2c)  # fmt: skip
         assert torch.allclose(level.objective(w2c), want, atol=1e-6), level.name
         assert abs(float(level.objective(w2c) - unmasked.objective(w2c))) > 1e-6
-    priv = Localizer(private, masked, "privacy", cfg, n_threads=1)
+    priv = Localizer(private, masked, "privacy", cfg, n_threads=1, nets=_nets(private))
     assert [lv.name for lv in priv.levels(i, image, scene.w2c[i])] == private.levels
-    q = query_labels(private.encoders, image, levels=private.levels, mask=keep)
+    q = query_labels(_nets(private).encoders, image, levels=private.levels, mask=keep)
     for m in q.labels.values():
         np.testing.assert_array_equal(m < 0, ~level_mask(keep, m.shape))
         assert (m[m < 0] == IGNORE_LABEL).all()

@@ -24,6 +24,7 @@ from gsffs.configs import apply_overrides, to_dict
 from gsffs.errors import InputError
 from gsffs.model.feature_field import FeatureField
 from gsffs.model.gaussians import GaussianModel
+from gsffs.model.query_nets import QueryNets, nets_path
 from gsffs.model.scene_file import (
     PrivateScene,
     SceneModel,
@@ -33,7 +34,8 @@ from gsffs.model.scene_file import (
 from gsffs.train.config import TRAIN_PROFILES
 
 N, K, D = 40, 5, 4  # Gaussians, classes, feature dim
-FULL, PRIVATE = "full", "private"
+FULL, PRIVATE, NETS = "full", "private", "nets"
+LOADERS = {FULL: load_model, PRIVATE: load_model, NETS: QueryNets.load}
 
 
 def _build(root: Path) -> dict[str, Path]:
@@ -74,7 +76,7 @@ def _build(root: Path) -> dict[str, Path]:
     save_checkpoint(full, tensors, meta)
     private = root / "private.safetensors"
     export_private(SceneModel.load(full), private)
-    return {FULL: full, PRIVATE: private}
+    return {FULL: full, PRIVATE: private, NETS: nets_path(private)}
 
 
 @pytest.fixture(scope="module")
@@ -185,15 +187,21 @@ CASES = [
     _T(PRIVATE, _drop("geometry.opacities"), "missing tensor 'geometry.opacities'",
        id="p-missing-opacities"),
     _T(PRIVATE, _drop("labels.fine"), "missing tensor 'labels.fine'", id="p-missing-labels"),
-    _T(PRIVATE, _drop(_ENC_W), f"missing tensor '{_ENC_W}'", id="p-missing-encoder-weight"),
+    _T(NETS, _drop(_ENC_W), f"missing tensor '{_ENC_W}'", id="n-missing-encoder-weight"),
     _T(PRIVATE, _add("geometry.sh", torch.zeros(N, 3)), "must not hold", "'geometry.sh'",
        id="p-extra-sh"),
     _T(PRIVATE, _add("features.x", torch.zeros(N, D)), "must not hold", "'features.x'",
        id="p-extra-features"),
-    _T(PRIVATE, _add("encoders.colours", torch.zeros(N, 3)), "'encoders.colours'",
-       id="p-extra-encoder-name"),
-    _T(PRIVATE, _set(_ENC_W, lambda x: torch.zeros(16, 3, 5, 5)), f"'{_ENC_W}'",
-       "shape [16, 3, 5, 5], expected [16, 3, 3, 3]", id="p-encoder-shape"),
+    _T(NETS, _add("encoders.colours", torch.zeros(N, 3)), "'encoders.colours'",
+       id="n-extra-encoder-name"),
+    _T(NETS, _add("sh_dc", torch.zeros(N, 3)), "beyond the nets", "'sh_dc'", id="n-extra-colours"),
+    _T(NETS, _set(_ENC_W, lambda x: torch.zeros(16, 3, 5, 5)), f"'{_ENC_W}'",
+       "shape [16, 3, 5, 5], expected [16, 3, 3, 3]", id="n-encoder-shape"),
+    # -- private scene: the query-side nets are the clients' file, never the map's
+    _T(PRIVATE, _add(_ENC_W, torch.zeros(16, 3, 3, 3)), "holds the query-side nets",
+       id="p-holds-encoder-weights"),
+    _T(PRIVATE, _meta("encoders", value={}), "holds the query-side nets",
+       id="p-holds-encoder-config"),
     _T(PRIVATE, _views(distance=None), "mapping views need all of", id="p-views-partial"),
     _T(PRIVATE, _views(intrinsics=torch.ones(3, 4, dtype=torch.float64)), "'views.intrinsics'",
        "[M, 6]", id="p-views-intrinsics-shape"),
@@ -231,14 +239,19 @@ CASES = [
        id="p-meta-num-gaussians-mismatch"),
     _T(PRIVATE, _meta("num_gaussians", value=float(N)),
        "metadata 'num_gaussians' must be an integer, got float", id="p-meta-num-gaussians-float"),
-    _T(PRIVATE, _meta("encoders", value="conv"), "metadata 'encoders' must be an object, got str",
-       id="p-meta-encoders-not-dict"),
-    _T(PRIVATE, _meta("encoders", "num_classes", value=K + 1), "num_classes",
-       id="p-meta-encoders-classes-mismatch"),
-    _T(PRIVATE, _meta("encoders", "fine_width", value="16"),
-       "metadata 'encoders.fine_width' must be an integer, got str", id="p-meta-encoder-type"),
-    _T(PRIVATE, _meta("encoders", "backbone", value="resnet"), "'resnet'",
-       id="p-meta-encoder-backbone"),
+    _T(PRIVATE, _meta("coarse_stride", value=0), "metadata 'coarse_stride'",
+       id="p-meta-coarse-stride"),
+    _T(NETS, _meta("encoders", value="conv"), "metadata 'encoders' must be an object, got str",
+       id="n-meta-encoders-not-dict"),
+    _T(NETS, _meta("encoders", "num_classes", value=K + 1), "num_classes",
+       id="n-meta-encoders-classes-mismatch"),
+    _T(NETS, _meta("encoders", "fine_width", value="16"),
+       "metadata 'encoders.fine_width' must be an integer, got str", id="n-meta-encoder-type"),
+    _T(NETS, _meta("encoders", "backbone", value="resnet"), "'resnet'",
+       id="n-meta-encoder-backbone"),
+    _T(NETS, _meta("coarse_stride", value=3), "coarse stride", id="n-meta-stride-mismatch"),
+    _T(NETS, _meta("kind", value="gsffs.private_scene"), "not a gsffs query nets file",
+       id="n-wrong-kind"),
     _T(PRIVATE, _meta("downscale", value=[2]), "metadata 'downscale' must be a number, got list",
        id="p-meta-downscale-list"),
     _T(PRIVATE, _meta("source_model", value="/home/someone/run"), "metadata", "'source_model'",
@@ -326,7 +339,7 @@ def _corrupt(files: dict[str, Path], tmp_path: Path, kind, edit, to_bytes) -> Pa
 def test_a_corrupt_file_gives_one_input_error(files, tmp_path, kind, edit, to_bytes, words):
     path = _corrupt(files, tmp_path, kind, edit, to_bytes)
     with pytest.raises(InputError) as info:
-        load_model(path)
+        LOADERS[kind](path)
     msg = str(info.value)
     assert info.value.path == path and msg.startswith(f"{path}: ")
     for word in words:
@@ -369,8 +382,11 @@ def test_the_untouched_files_load_and_work(files):
     mem = full.private()
     for a, b in zip(mem.splats(), private.splats(), strict=True):
         assert torch.equal(a, b)
+    nets = QueryNets.load(files[NETS])
+    nets.check_matches(private)
+    assert nets.levels == ["coarse", "fine"] and nets.num_classes == K and nets.downscale == 2.0
     with torch.no_grad():
-        out = private.encoders(torch.rand(1, 3, 16, 24))
+        out = nets.encoders(torch.rand(1, 3, 16, 24))
     assert out["fine_logits"].shape == (1, K, 16, 24)
 
 

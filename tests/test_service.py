@@ -117,6 +117,7 @@ def trained(tmp_path_factory):
     views = MapViews.from_scene(scene)
     export_private(SceneModel.load(root / "run"), scenes / "room.safetensors", views)
     shutil.copy(scenes / "room.safetensors", scenes / "annex.safetensors")
+    shutil.copy(scenes / "room.nets.safetensors", scenes / "annex.nets.safetensors")
     tokens = {"room": secrets.token_urlsafe(24), "annex": secrets.token_urlsafe(24)}
     (root / "tokens.json").write_text(json.dumps(tokens))
     (root / "tokens.json").chmod(0o600)
@@ -467,3 +468,23 @@ def test_bad_server_inputs_are_refused_before_ray_starts(trained, tmp_path, caps
     shutil.copy(root / "scenes" / "room.safetensors", odd / "-room.safetensors")
     rc, err = serve(odd, {})
     assert rc == 2 and "not a scene id" in err and len(err.strip().splitlines()) == 1
+    # a map without its nets file: the server has nothing to hand its clients
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(root / "scenes" / "room.safetensors", lone / "room.safetensors")
+    rc, err = serve(lone, {"room": "z" * 20})
+    assert rc == 2 and "query nets file not found" in err and "room.nets.safetensors" in err
+
+
+def test_the_replicas_hold_the_map_and_the_clients_the_nets(trained):
+    """What a server loads: each map (geometry and labels, no encoder tensor) as a scene, its
+    nets file beside it as that scene's client bundle, never as a scene of its own."""
+    from gsffs.service.scenes import load_scene_dir
+
+    served = load_scene_dir(trained["root"] / "scenes")
+    assert sorted(served) == ["annex", "room"]
+    room = served["room"]
+    assert not hasattr(room.private, "encoders")
+    tensors, _ = load_checkpoint(room.path)
+    assert not [k for k in tensors if k.startswith("encoders.")]
+    assert room.facts.bundle and room.facts.coarse_stride == room.private.coarse_stride

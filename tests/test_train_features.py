@@ -12,6 +12,7 @@ from synthetic import make_scene, small_joint_config
 
 from gsffs.audit.storage import audit_private_file
 from gsffs.data import load_scene
+from gsffs.model.query_nets import QueryNets, nets_path
 from gsffs.model.scene_file import PrivateScene, SceneModel, export_private, load_model
 from gsffs.render import rasterize
 from gsffs.train.trainer import Trainer
@@ -159,7 +160,8 @@ def test_no_sopt_assigns_query_features_to_the_prototypes(scene_and_geometry, tm
     export_private(model, tmp_path / "private.safetensors")
     private = PrivateScene.load(tmp_path / "private.safetensors")
     image = scene.load_image(0)
-    for nets in (model.encoders, private.encoders):
+    assert private.num_classes == model.features.cfg.num_classes
+    for nets in (model.encoders, QueryNets.load(nets_path(private.path)).encoders):
         assert isinstance(nets.fine_head, PrototypeHead)
         q = query_labels(nets, image)
         with torch.no_grad():

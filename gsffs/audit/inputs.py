@@ -21,12 +21,13 @@ The target of every map is the real image (``scene.load_image(i)``).
 
 Learnt from: images the attacker owns (never the target's), turned into the target's map
 spaces by what the attacker holds of the target (:func:`image_maps`): the query-side nets
-ship in the private file and in every client, so anyone holding them can compute, for any
-image, the encoders' features (what feature renders are trained to reproduce) and the
-segmentation heads' labels (what label renders and client maps hold). Each scene's feature
-space and label numbering are its own, so maps of other scenes would teach nothing about the
-target's; its own nets on other images do. RGB renders are images, so the RGB reference
-learns from the images themselves.
+(the private map's ``NAME.nets.safetensors``) ship to every client, so anyone holding them (a
+client, or whoever takes them from one) can compute, for any image, the encoders' features
+(what feature renders are trained to reproduce) and the segmentation heads' labels (what
+label renders and client maps hold). Each scene's feature space and label numbering are its
+own, so maps of other scenes teach little about the target's (``attacker_nets=other``: an
+attacker holding the map but not its nets); its own nets on other images do. RGB renders
+are images, so the RGB reference learns from the images themselves.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ from gsffs.audit.config import INPUT_KINDS
 from gsffs.data import Scene
 from gsffs.errors import InputError
 from gsffs.model.encoders import upsample_features
-from gsffs.model.scene_file import LEVELS, PrivateScene, SceneModel
+from gsffs.model.query_nets import LEVELS, QueryNets
+from gsffs.model.scene_file import PrivateScene, SceneModel
 from gsffs.render import rasterize
 from gsffs.train.nvs import render_image
 
@@ -51,7 +53,12 @@ KIND_TITLES = {
     "labels": "Label render (private scene, GSFFs-PR Privacy)",
     "segmentation": "2D segmentation sent by a client (argmax of the head on the real image)",
     "label_edges": "Label boundaries (private scene's label render, segment edges only)",
+    "labels_without_nets": "Label render, attacker holding the private map but not its query "
+    "nets (decoded through another scene's nets)",
 }
+# Not an input kind of its own: the label renders scored by another scene's label inverter
+# (gsffs.audit.protocol.run_audit), where the audit holds two or more scenes.
+MAP_ONLY = "labels_without_nets"
 
 
 def check_kinds(kinds: list[str]) -> list[str]:
@@ -91,17 +98,19 @@ def label_edges(label_maps: torch.Tensor, num_classes: int) -> torch.Tensor:
     return edges.float()
 
 
-def _segmentation_maps(private: PrivateScene, image: torch.Tensor, blend: bool) -> torch.Tensor:
-    """One-hot argmax of the segmentation heads on ``image`` [H, W, 3], per level: the coarse
-    cells repeated over their pixels (``blend`` False: what a client sends) or upsampled
-    bilinearly (``blend`` True: as a label render's coarse level is)."""
+def _segmentation_maps(
+    nets: QueryNets, image: torch.Tensor, blend: bool, levels: list[str]
+) -> torch.Tensor:
+    """One-hot argmax of the segmentation heads on ``image`` [H, W, 3], per level of
+    ``levels``: the coarse cells repeated over their pixels (``blend`` False: what a client
+    sends) or upsampled bilinearly (``blend`` True: as a label render's coarse level is)."""
     size = tuple(image.shape[:2])
-    stride = private.encoders.coarse_stride
-    enc = private.encoders(image.permute(2, 0, 1)[None])
+    stride = nets.coarse_stride
+    enc = nets.encoders(image.permute(2, 0, 1)[None])
     per_level = []
-    for lv in private.levels:
+    for lv in levels:
         labels = enc[f"{lv}_logits"][0].argmax(0)
-        one_hot = F.one_hot(labels, private.num_classes).permute(2, 0, 1).float()
+        one_hot = F.one_hot(labels, nets.num_classes).permute(2, 0, 1).float()
         if lv == "coarse":
             if blend:
                 one_hot = upsample_features(one_hot[None], stride, size, normalize=False)[0]
@@ -112,31 +121,35 @@ def _segmentation_maps(private: PrivateScene, image: torch.Tensor, blend: bool) 
 
 
 @torch.no_grad()
-def image_maps(private: PrivateScene, image: torch.Tensor, kinds: list[str]) -> dict:
-    """The maps of an attacker-owned ``image`` [H, W, 3] in the target's spaces (its nets):
-    rgb the image, features its encoder features (unit per pixel, coarse upsampled as a
-    feature render is), labels and segmentation its heads' one-hot labels."""
+def image_maps(
+    nets: QueryNets, image: torch.Tensor, kinds: list[str], levels: list[str] | None = None
+) -> dict:
+    """The maps of an attacker-owned ``image`` [H, W, 3] in the spaces of ``nets`` (a scene's
+    query-side nets): rgb the image, features its encoder features (unit per pixel, coarse
+    upsampled as a feature render is), labels and segmentation its heads' one-hot labels, of
+    ``levels`` (default: every level the nets head; give the private map's levels)."""
+    levels = list(nets.levels) if levels is None else list(levels)
     size = tuple(image.shape[:2])
     out: dict[str, torch.Tensor] = {}
     if "rgb" in kinds:
         out["rgb"] = image.permute(2, 0, 1)
     if "features" in kinds:
-        enc = private.encoders(image.permute(2, 0, 1)[None])
+        enc = nets.encoders(image.permute(2, 0, 1)[None])
         per_level = []
         for lv in LEVELS:  # a feature render has every level, whatever labels the file keeps
             f = F.normalize(enc[lv][0], dim=0)
             if lv == "coarse":
-                f = upsample_features(f[None], private.encoders.coarse_stride, size)[0]
+                f = upsample_features(f[None], nets.coarse_stride, size)[0]
             per_level.append(f[:, : size[0], : size[1]])
         out["features"] = torch.cat(per_level, 0)
     if "labels" in kinds or "label_edges" in kinds:
-        blended = _segmentation_maps(private, image, blend=True)
+        blended = _segmentation_maps(nets, image, True, levels)
         if "labels" in kinds:
             out["labels"] = blended
         if "label_edges" in kinds:
-            out["label_edges"] = label_edges(blended, private.num_classes)
+            out["label_edges"] = label_edges(blended, nets.num_classes)
     if "segmentation" in kinds:
-        out["segmentation"] = _segmentation_maps(private, image, blend=False)
+        out["segmentation"] = _segmentation_maps(nets, image, False, levels)
     return {k: v.contiguous() for k, v in out.items()}
 
 
@@ -144,19 +157,21 @@ def image_maps(private: PrivateScene, image: torch.Tensor, kinds: list[str]) -> 
 def view_maps(
     model: SceneModel,
     private: PrivateScene,
+    nets: QueryNets,
     scene: Scene,
     i: int,
     kinds: list[str],
     n_threads: int | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Target image [3, H, W] and the requested maps [C, H, W] for view ``i`` of ``scene``."""
+    """Target image [3, H, W] and the requested maps [C, H, W] for view ``i`` of ``scene``
+    (``nets``: the scene's own query nets, what its clients run for the ``segmentation``)."""
     if model.features is None:
         raise InputError("this model has no feature field (train the joint phase)", model.path)
     image = torch.from_numpy(scene.load_image(i))
     size = tuple(image.shape[:2])
     cam = scene.cameras[i]
     w2c = torch.as_tensor(scene.w2c[i], dtype=torch.float32)
-    stride = private.encoders.coarse_stride
+    stride = private.coarse_stride
     levels = private.levels
     out: dict[str, torch.Tensor] = {}
     if "rgb" in kinds:
@@ -186,7 +201,7 @@ def view_maps(
         if "label_edges" in kinds:
             out["label_edges"] = label_edges(rendered, private.num_classes)
     if "segmentation" in kinds:
-        out["segmentation"] = _segmentation_maps(private, image, blend=False)
+        out["segmentation"] = _segmentation_maps(nets, image, False, levels)
     return image.permute(2, 0, 1).contiguous(), {k: v.contiguous() for k, v in out.items()}
 
 
@@ -194,6 +209,7 @@ def collect_maps(
     scene_name: str,
     model: SceneModel,
     private: PrivateScene,
+    nets: QueryNets,
     scene: Scene,
     indices: list[int],
     kinds: list[str],
@@ -205,7 +221,7 @@ def collect_maps(
 
     result = ViewMaps(scene_name, maps={k: [] for k in kinds})
     for i in tqdm(indices, disable=not progress, desc=f"render {scene_name}", leave=False):
-        target, maps = view_maps(model, private, scene, i, kinds, n_threads)
+        target, maps = view_maps(model, private, nets, scene, i, kinds, n_threads)
         result.view_names.append(scene.names[i])
         result.targets.append(target)
         for k in kinds:

@@ -38,6 +38,7 @@ from gsffs.atomic import png_bytes, write_bytes_atomic, write_json_atomic, write
 from gsffs.audit.config import GATE_DB, AuditConfig
 from gsffs.audit.inputs import (
     KIND_TITLES,
+    MAP_ONLY,
     ViewMaps,
     check_kinds,
     collect_maps,
@@ -50,6 +51,7 @@ from gsffs.audit.storage import storage_audit
 from gsffs.configs import to_dict
 from gsffs.data import Scene, load_scene
 from gsffs.errors import InputError
+from gsffs.model.query_nets import QueryNets, nets_path
 from gsffs.model.scene_file import PrivateScene, SceneModel, export_private, resolve_model_path
 from gsffs.threads import set_threads
 from gsffs.train.losses import psnr, ssim
@@ -72,6 +74,7 @@ class AuditScene:
     model: SceneModel
     private: PrivateScene
     private_file: Path
+    nets: QueryNets  # its query-side nets, read back from their file (what a client holds)
     scene: Scene
     storage: dict
 
@@ -138,8 +141,11 @@ def load_audit_scene(
         print(f"[privacy-audit] {name}: exporting the private scene -> {private_file}")
     export_private(model, private_file, levels=levels)
     private = PrivateScene.load(private_file)
+    nets = QueryNets.load(nets_path(private_file))
     storage = storage_audit(model_file, private_file)
-    return AuditScene(name, Path(run), model_file, model, private, private_file, scene, storage)
+    return AuditScene(
+        name, Path(run), model_file, model, private, private_file, nets, scene, storage
+    )
 
 
 def corpus_downscale(folder: str | Path, configured: float, target_width: float) -> float:
@@ -187,6 +193,25 @@ def _train(kind: str, inputs: list[torch.Tensor], targets: list[torch.Tensor], c
         desc=desc,
     )
     return model, history
+
+
+def _score(model: UNetInverter, ev: ViewMaps, kind: str, constant_psnr: float) -> tuple[dict, list]:
+    """An inverter's reconstructions of ``ev.maps[kind]`` scored against the real images."""
+    rows, recon = [], []
+    for name, x, y in zip(ev.view_names, ev.maps[kind], ev.targets, strict=True):
+        pred = reconstruct(model, x.float())
+        recon.append(pred)
+        rows.append({"name": name, **_image_metrics(pred, y.permute(1, 2, 0))})
+    r = {
+        "title": KIND_TITLES[kind],
+        "channels": int(ev.channels(kind)),
+        "psnr": _mean(rows, "psnr"),
+        "ssim": _mean(rows, "ssim"),
+        "above_constant_db": _mean(rows, "psnr") - constant_psnr,
+        "lpips": None,
+        "per_image": rows,
+    }
+    return r, recon
 
 
 def run_audit(
@@ -295,14 +320,22 @@ def run_audit(
     baselines: dict[str, dict] = {}
     examples: list[Path] = []
     shared: dict[str, tuple] = {}  # kind -> (inverter, history): kinds independent of the target
+    label_inverters: dict[str, tuple] = {}  # target -> (its label inverter, weights file)
+    label_maps: dict[str, ViewMaps] = {}  # target -> its label renders, for the map-alone row
     render_s = 0.0
     for ti, t in enumerate(targets):
-        nets = (
-            t.private if cfg.attacker_nets == "target" else targets[(ti + 1) % len(targets)].private
-        )
+        nets = t.nets if cfg.attacker_nets == "target" else targets[(ti + 1) % len(targets)].nets
         t0 = time.perf_counter()
         ev = collect_maps(
-            t.name, t.model, t.private, t.scene, eval_views[t.name], kinds, n_threads, progress
+            t.name,
+            t.model,
+            t.private,
+            t.nets,
+            t.scene,
+            eval_views[t.name],
+            kinds,
+            n_threads,
+            progress,
         )
         render_s += time.perf_counter() - t0
         base_rows = [
@@ -316,7 +349,9 @@ def run_audit(
                 model, history = shared[kind]
             else:
                 inputs = [
-                    image_maps(nets, im.permute(1, 2, 0), [kind])[kind].to(torch.float16)
+                    image_maps(nets, im.permute(1, 2, 0), [kind], t.private.levels)[kind].to(
+                        torch.float16
+                    )
                     for im in images
                 ]
                 if inputs[0].shape[0] != ev.channels(kind):
@@ -333,32 +368,44 @@ def run_audit(
             stem = kind if kind in shared else f"{t.name}_{kind}"
             weights = out / "inverters" / f"{stem}.safetensors"
             save_inverter(weights, model, {"input_kind": kind, "config": to_dict(cfg)})
-            rows = []
-            recon[kind] = []
-            for name, x, y in zip(ev.view_names, ev.maps[kind], ev.targets, strict=True):
-                pred = reconstruct(model, x.float())
-                recon[kind].append(pred)
-                rows.append({"name": name, **_image_metrics(pred, y.permute(1, 2, 0))})
-            r = {
-                "title": KIND_TITLES[kind],
-                "channels": int(ev.channels(kind)),
-                "psnr": _mean(rows, "psnr"),
-                "ssim": _mean(rows, "ssim"),
-                "above_constant_db": _mean(rows, "psnr") - baselines[t.name]["psnr"],
-                "lpips": None,
-                "train_seconds": history.seconds,
-                "final_loss": history.final_loss,
-                "loss_history": {"iterations": history.iterations, "losses": history.losses},
-                "weights": str(weights),
-                "per_image": rows,
-            }
+            r, recon[kind] = _score(model, ev, kind, baselines[t.name]["psnr"])
+            r.update(
+                train_seconds=history.seconds,
+                final_loss=history.final_loss,
+                loss_history={"iterations": history.iterations, "losses": history.losses},
+                weights=str(weights),
+            )
             results[t.name][kind] = r
+            if kind == "labels":
+                label_inverters[t.name] = (model, weights)
+                label_maps[t.name] = ViewMaps(
+                    t.name, ev.view_names, ev.targets, {MAP_ONLY: ev.maps["labels"]}
+                )
             say(
                 f"[privacy-audit] {t.name} {kind}: PSNR {r['psnr']:.2f} dB "
                 f"({r['above_constant_db']:+.2f} over the constant image), SSIM {r['ssim']:.3f}"
             )
         examples += _write_examples(out, ev, recon, kinds, cfg.num_examples)
         del ev, recon
+
+    # The map alone: an attacker who holds a private map but not its query nets has to
+    # decode its labels through some other scene's nets. Target i's label inverter learnt
+    # from the corpus mapped through scene i's nets, so for scene i + 1 it is exactly the
+    # inverter attacker_nets=other trains (same images, seed and settings): scored again on
+    # the next scene's label renders, without training anything more.
+    if cfg.attacker_nets == "target" and len(label_maps) >= 2:
+        names = list(label_maps)
+        for j, name in enumerate(names):
+            donor = names[(j + 1) % len(names)]  # whose nets the inverter learnt through
+            model, weights = label_inverters[donor]
+            r, _ = _score(model, label_maps[name], MAP_ONLY, baselines[name]["psnr"])
+            r.update(decoded_through=donor, weights=str(weights))
+            results[name][MAP_ONLY] = r
+            say(
+                f"[privacy-audit] {name} labels, the map alone (decoded through {donor}'s "
+                f"nets): PSNR {r['psnr']:.2f} dB ({r['above_constant_db']:+.2f})"
+            )
+    del label_maps
 
     summary = {
         kind: {
@@ -369,7 +416,7 @@ def run_audit(
                 np.mean([results[t][kind]["above_constant_db"] for t in results])
             ),
         }
-        for kind in kinds
+        for kind in [*kinds, *([MAP_ONLY] if MAP_ONLY in results[targets[0].name] else [])]
     }
     gate = {"thresholds_db": dict(GATE_DB), "passed": None}
     for kind, key in (("rgb", "rgb_above_constant_db"), ("features", "feature_above_constant_db")):
@@ -400,10 +447,23 @@ def run_audit(
             "widest_gap_db": summary["features"]["above_constant_db"],
             "constant_ssim": float(np.mean([b["ssim"] for b in baselines.values()])),
         }
+        if MAP_ONLY in summary:
+            below = summary["features"]["psnr"] - summary[MAP_ONLY]["psnr"]
+            comparison["map_alone"] = {
+                "label_psnr_below_feature_db": below,
+                "meets_gap_target": bool(below >= TARGET_GAP_DB),
+                "label_ssim": summary[MAP_ONLY]["ssim"],
+                "meets_label_ssim_target": bool(summary[MAP_ONLY]["ssim"] < TARGET_LABEL_SSIM),
+                "label_above_constant_db": summary[MAP_ONLY]["above_constant_db"],
+            }
     report = {
         "kind": "gsffs.privacy_audit",
         "gate": gate,
         "label_vs_feature_db": label_vs_feature,
+        # the same for an attacker holding the private map but not its query nets
+        "label_without_nets_vs_feature_db": comparison.get("map_alone", {}).get(
+            "label_psnr_below_feature_db"
+        ),
         "comparison": comparison,
         "protocol": {
             "mode": mode,
@@ -431,7 +491,9 @@ def run_audit(
         "baseline_mean_colour": baselines,
         "lpips_note": LPIPS_NOTE,
         "storage": {t.name: t.storage for t in targets},
-        "storage_ok": all(t.storage["private_scene"]["ok"] for t in targets),
+        "storage_ok": all(
+            t.storage["private_scene"]["ok"] and t.storage["query_nets"]["ok"] for t in targets
+        ),
         "examples": [str(p) for p in examples],
         "seconds": {"render": render_s, "total": time.perf_counter() - t_start},
     }
@@ -539,8 +601,21 @@ def markdown_report(report: dict, out: Path) -> str:
             f"Labels vs features: reconstructions from label renders are "
             f"{_fmt(c['label_psnr_below_feature_db'])} dB below those from feature renders "
             f"(target >= {c['target_gap_db']:.0f} dB: {gap_ok}); SSIM from labels "
-            f"{_fmt(c['label_ssim'], 3)} (target < {c['target_label_ssim_below']}: {ssim_ok})."
+            f"{_fmt(c['label_ssim'], 3)} (target < {c['target_label_ssim_below']}: {ssim_ok}); "
+            "the attacker holds the scene's query nets (any client does)."
         )
+        if "map_alone" in c:
+            m = c["map_alone"]
+            lines += [
+                "",
+                "The map alone (an attacker holding the private map, not its query nets: the "
+                "labels decoded through another held-out scene's nets, by that scene's label "
+                f"inverter): {_fmt(m['label_psnr_below_feature_db'])} dB below the feature "
+                f"renders (target: {'met' if m['meets_gap_target'] else 'NOT met'}), "
+                f"{m['label_above_constant_db']:+.2f} dB over the constant image, SSIM "
+                f"{_fmt(m['label_ssim'], 3)} "
+                f"(target: {'met' if m['meets_label_ssim_target'] else 'NOT met'}).",
+            ]
         if "widest_gap_db" in c:
             lines += [
                 "",
@@ -554,28 +629,31 @@ def markdown_report(report: dict, out: Path) -> str:
         "## Storage",
         "",
         "| scene | Gaussians | full file (MiB) | full B / Gaussian (file; Gaussian arrays) | "
-        "private file (MiB) | private B / Gaussian (geometry + labels) | encoders (MiB) | "
-        "private file check |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "private file (MiB) | private B / Gaussian (geometry + labels) | private file check | "
+        "query nets file, the clients' (MiB) | nets file check |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     mib = 1024 * 1024
     problems = []
     for name, st in report["storage"].items():
-        f, pr = st["full_scene"], st["private_scene"]
+        f, pr, nets = st["full_scene"], st["private_scene"], st["query_nets"]
         lines.append(
             f"| {name} | {f['num_gaussians']} | {f['file_bytes'] / mib:.2f} | "
             f"{f['bytes_per_gaussian_file']:.1f}; {f['bytes_per_gaussian_arrays']:.1f} | "
-            f"{pr['file_bytes'] / mib:.2f} | "
-            f"{pr['bytes_per_gaussian']:.1f} | {pr['encoder_bytes'] / mib:.2f} | "
-            f"{'ok' if pr['ok'] else 'FAILED'} |"
+            f"{pr['file_bytes'] / mib:.2f} | {pr['bytes_per_gaussian']:.1f} | "
+            f"{'ok' if pr['ok'] else 'FAILED'} | {nets['file_bytes'] / mib:.2f} | "
+            f"{'ok' if nets['ok'] else 'FAILED'} |"
         )
         problems += [f"- `{name}`: {msg}" for msg in pr["problems"]]
+        problems += [f"- `{name}` nets: {msg}" for msg in nets["problems"]]
     lines.append("")
     lines.append(
         "The check: every byte of the private file is geometry, one integer label per Gaussian "
-        "per level, the mapping cameras' poses and intrinsics, the query-side encoder weights "
-        "or the header (gsffs.model.scene_file.BYTE_CLASSES), and the file passes the private "
-        "scene's schema (gsffs.model.scene_file.validate_private)."
+        "per level, the mapping cameras' poses and intrinsics or the header "
+        "(gsffs.model.scene_file.BYTE_CLASSES), and the file passes the private scene's schema "
+        "(gsffs.model.scene_file.validate_private). The query-side nets are a file apart "
+        "(NAME.nets.safetensors, for the clients), checked against their own schema "
+        "(gsffs.model.query_nets.validate_query_nets: encoder weights and conventions only)."
     )
     if problems:
         lines += ["", "Problems:", *problems]

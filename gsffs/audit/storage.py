@@ -2,11 +2,13 @@
 the full scene.
 
 Every byte of a private file belongs to a class of ``gsffs.model.scene_file.BYTE_CLASSES``
-(geometry, labels, mapping views, query-side encoder weights) or to the safetensors header
-(the metadata, ``PRIVATE_META_KEYS`` only). The check is the loader's own schema
-(``validate_private``: each tensor's presence, dtype, shape and values, the encoder tensors
-against the module their config builds, no tensor or metadata key beyond the schema), so the
-audit passes exactly the files ``PrivateScene.load`` accepts; anything else fails, named.
+(geometry, labels, mapping views) or to the safetensors header (the metadata,
+``PRIVATE_META_KEYS`` only). The check is the loader's own schema (``validate_private``: each
+tensor's presence, dtype, shape and values, no tensor or metadata key beyond the schema), so
+the audit passes exactly the files ``PrivateScene.load`` accepts; anything else fails, named.
+The map's query-side nets (``NAME.nets.safetensors``, the clients' part) are checked apart,
+against their own schema (``gsffs.model.query_nets.validate_query_nets``: encoder weights and
+the conventions, nothing else).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 
 from gsffs.checkpoint import load_checkpoint
 from gsffs.errors import InputError
+from gsffs.model.query_nets import nets_path, validate_query_nets
 from gsffs.model.scene_file import (
     BYTE_CLASSES,
     PRIVATE_KIND,
@@ -97,9 +100,30 @@ def audit_private_file(path: str | Path) -> dict:
         "byte_classes": classes,
         "geometry_and_labels_bytes": per_gaussian,
         "view_bytes": by_class["views"],
-        "encoder_bytes": by_class["encoders"],
         "bytes_per_gaussian": per_gaussian / max(n, 1),
         "tensors": inventory,
+    }
+
+
+def audit_nets_file(path: str | Path) -> dict:
+    """A private map's query-side nets file: its size and whether it holds the nets and
+    nothing else (``ok`` when its schema holds)."""
+    path = Path(path)
+    if not path.is_file():
+        return {"path": str(path), "ok": False, "problems": ["not found"], "file_bytes": 0}
+    tensors, meta = load_checkpoint(path)
+    problems = []
+    try:
+        validate_query_nets(tensors, meta, path)
+    except InputError as exc:
+        problems.append(str(exc))
+    return {
+        "path": str(path),
+        "ok": not problems,
+        "problems": problems,
+        "file_bytes": path.stat().st_size,
+        "tensor_bytes": sum(_nbytes(t) for t in tensors.values()),
+        "metadata_keys": sorted(meta),
     }
 
 
@@ -118,6 +142,7 @@ def storage_audit(model_file: str | Path, private_file: str | Path) -> dict:
         groups[group] = groups.get(group, 0) + _nbytes(t)
     per_gaussian = groups.get("gaussians", 0) + groups.get("filter_3d", 0)
     private = audit_private_file(private_file)
+    nets = audit_nets_file(nets_path(private_file))
     full_size = model_file.stat().st_size
     return {
         "full_scene": {
@@ -131,5 +156,6 @@ def storage_audit(model_file: str | Path, private_file: str | Path) -> dict:
             "has_features": bool(full_meta.get("has_features", False)),
         },
         "private_scene": private,
+        "query_nets": nets,
         "private_to_full_size_ratio": private["file_bytes"] / max(full_size, 1),
     }

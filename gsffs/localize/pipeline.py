@@ -39,6 +39,7 @@ from gsffs.localize.refine import (
 )
 from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
 from gsffs.localize.search import search, view_spacing_deg
+from gsffs.model.query_nets import QueryNets
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, load_model
 from gsffs.render import rasterize
 from gsffs.threads import adapt_threads, set_threads, user_set_threads
@@ -54,9 +55,13 @@ class Localizer:
         mode: str,
         cfg: LocalizeConfig,
         n_threads: int | None = None,
+        nets: QueryNets | None = None,
     ) -> None:
         """``scene`` holds the queries (and the mapping cameras, unless a private scene file
-        holds them: then ``scene`` may be None and only label maps localize)."""
+        holds them: then ``scene`` may be None and only label maps localize). ``nets``: the
+        query-side nets of a private scene (its ``.nets.safetensors``), needed to localize
+        query images with it; label maps a client computed need none. A full model brings
+        its own."""
         if mode not in MODES:
             raise InputError(f"mode must be one of {MODES}, got {mode!r}")
         if cfg.optimizer not in OPTIMIZERS:
@@ -83,8 +88,14 @@ class Localizer:
                 )
             views = MapViews.from_scene(scene)
             self.mapping = scene.split("mapping") or list(range(len(scene)))
-        if isinstance(model, SceneModel) and mode == "privacy":
-            model = model.private(views)
+        if isinstance(model, SceneModel):
+            if nets is not None:
+                raise InputError("a full model brings its own query nets: give no nets file")
+            nets = model.query_nets() if model.features is not None else None
+            if mode == "privacy":
+                model = model.private(views)
+        elif nets is not None:
+            nets.check_matches(model)
         self.model, self.scene, self.mode, self.cfg = model, scene, mode, cfg
         self.views = views
         self.n_threads = n_threads
@@ -95,7 +106,12 @@ class Localizer:
         if cfg.search == "auto":
             sparse = view_spacing_deg(views.w2c) > cfg.search_sparse_deg
             self.search_policy = "always" if sparse else "fallback"
-        self.encoders = model.encoders
+        self.encoders = None if nets is None else nets.encoders
+        # the coarse level's pixel size: the private map's own, or the full model's encoders'
+        if isinstance(model, PrivateScene):
+            self.coarse_stride = model.coarse_stride
+        else:  # no feature field (photometric on geometry only): no coarse level either
+            self.coarse_stride = 1 if nets is None else nets.coarse_stride
         # What does not depend on the query: the splats and each level's channels (features
         # in feature mode, one-hot labels in privacy mode; photometric colours depend on the
         # start and are evaluated per query).
@@ -137,14 +153,24 @@ class Localizer:
         kind = self._retrieval_kind()
         if kind == "thumbnail":
             return thumbnail_descriptor(image)
-        if self.encoders is None:
-            raise InputError(f"retrieval {kind!r} needs a model with encoders")
+        encoders = self.require_encoders(f"retrieval {kind!r} of a query image")
         if kind == "labels":
-            q = query_labels(self.encoders, image, levels=list(self.channels), mask=mask)
+            q = query_labels(encoders, image, levels=list(self.channels), mask=mask)
             return self._label_descriptor(q)
         with torch.no_grad():
-            enc = self.encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
+            enc = encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
         return gem_pool(enc["coarse"][0]).numpy()
+
+    def require_encoders(self, what: str):
+        """The query-side encoders, or an error saying that ``what`` needs them."""
+        if self.encoders is None:
+            raise InputError(
+                f"{what} needs the scene's query nets: give the private map's "
+                "NAME.nets.safetensors (gsffs export-private writes it), or localize the label "
+                "maps a client computed (gsffs query-labels)",
+                getattr(self.model, "path", None),
+            )
+        return self.encoders
 
     def _retrieval_level(self) -> str:
         return "coarse" if "coarse" in self.channels else next(iter(self.channels))
@@ -158,7 +184,7 @@ class Localizer:
         level = self._retrieval_level()
         cam = self.views.cameras[j]
         if level == "coarse":
-            cam = cam.at_stride(self.encoders.coarse_stride)
+            cam = cam.at_stride(self.coarse_stride)
         w2c = torch.as_tensor(self.views.w2c[j], dtype=torch.float32)
         with torch.no_grad():
             out = rasterize(
@@ -238,7 +264,8 @@ class Localizer:
                 )
             ]
         if self.mode == "privacy":
-            q = query_labels(self.encoders, image, levels=list(self.channels), mask=mask)
+            encoders = self.require_encoders("privacy localization of a query image")
+            q = query_labels(encoders, image, levels=list(self.channels), mask=mask)
             return self.label_levels(q, cam)
         with torch.no_grad():
             enc = self.encoders(img_t.permute(2, 0, 1)[None])
@@ -284,7 +311,7 @@ class Localizer:
             k = self.channels[lv].shape[1]
             if q.num_classes != k:
                 raise InputError(f"the label maps have {q.num_classes} classes, the scene {k}")
-            level_cam = camera.at_stride(self.encoders.coarse_stride) if lv == "coarse" else camera
+            level_cam = camera.at_stride(self.coarse_stride) if lv == "coarse" else camera
             labels2d = torch.from_numpy(q.labels[lv])
             if tuple(labels2d.shape) != (level_cam.height, level_cam.width):
                 raise InputError(
@@ -540,6 +567,7 @@ _WORKER: dict = {}
 
 def _worker_init(
     model_path: str,
+    nets_file: str | None,
     data: str,
     fmt: str,
     downscale: float,
@@ -552,7 +580,10 @@ def _worker_init(
 
     set_threads(threads)
     scene = load_scene(data, format=fmt, downscale=downscale)
-    _WORKER["localizer"] = Localizer(load_model(model_path), scene, mode, cfg, n_threads=threads)
+    nets = None if nets_file is None else QueryNets.load(nets_file)
+    _WORKER["localizer"] = Localizer(
+        load_model(model_path), scene, mode, cfg, n_threads=threads, nets=nets
+    )
 
 
 def _worker_run(i: int, starts: list[np.ndarray]) -> tuple[int, np.ndarray, dict]:
@@ -620,6 +651,7 @@ def localize_queries(
             initializer=_worker_init,
             initargs=(
                 args["model"],
+                args.get("nets"),
                 args["data"],
                 args["format"],
                 args["downscale"],

@@ -11,17 +11,19 @@ metadata's ``kind``:
   prototypes and the per-Gaussian features. What remains is geometry (centers, scales,
   rotations, opacities, with the 3D filter folded into scales and opacities so no
   camera-derived quantity is stored), ONE integer label per Gaussian per level (the hard
-  argmax of its soft assignment to the prototypes), the weights of the 2D encoders and
-  segmentation heads that the query side runs, the working downscale and, optionally, the
-  mapping views (:class:`MapViews`: the poses and intrinsics of the mapping cameras and the
-  scene's median camera distance, so that retrieval and refinement need no data folder; no
-  image, no image name). :class:`PrivateScene` renders label maps and refuses RGB or feature
-  rendering.
+  argmax of its soft assignment to the prototypes), the coarse stride and working downscale
+  the labels were made at and, optionally, the mapping views (:class:`MapViews`: the poses
+  and intrinsics of the mapping cameras and the scene's median camera distance, so that
+  retrieval and refinement need no data folder; no image, no image name).
+  :class:`PrivateScene` renders label maps and refuses RGB or feature rendering. The
+  query-side nets (2D encoders and segmentation heads) are NOT in it: they go to a file of
+  their own (``gsffs.model.query_nets``), the clients' part, so that whoever holds the map
+  does not also hold the means to read its labels.
 
 Both kinds answer the same questions, so that localization, rendering and the audit need not
 ask which one they hold: ``splats()`` (the Gaussians ready for ``rasterize``, 3D filter
 applied), ``levels``, ``level_channels(level)`` (per-Gaussian features of a full model,
-one-hot labels of a private one), ``encoders`` and ``downscale``. ``load_model`` reads
+one-hot labels of a private one) and ``downscale``. ``load_model`` reads
 either; ``SceneModel.load`` / ``PrivateScene.load`` insist on one kind.
 
 A file may come from someone else, so it is validated whole before any model is built from
@@ -47,6 +49,14 @@ from gsffs.geometry.camera import PinholeCamera
 from gsffs.model.encoders import EncoderConfig, FeatureEncoders
 from gsffs.model.feature_field import FeatureConfig, FeatureField
 from gsffs.model.gaussians import MAX_SH_DEGREE, GaussianModel
+from gsffs.model.query_nets import (
+    ENCODER_RULES,
+    LEVELS,
+    NETS_KIND,
+    QueryNets,
+    encoders_from_config,
+    nets_path,
+)
 from gsffs.model.validate import (
     FLOAT,
     INT,
@@ -57,7 +67,6 @@ from gsffs.model.validate import (
     above,
     at_least,
     class_labels,
-    each,
     finite,
     no_zero_rows,
     non_negative,
@@ -78,7 +87,7 @@ PRIVATE_META_KEYS = (
     "kind",
     "levels",
     "num_classes",
-    "encoders",
+    "coarse_stride",
     "num_gaussians",
     "downscale",
     "median_camera_distance",
@@ -86,7 +95,6 @@ PRIVATE_META_KEYS = (
 )
 GEOMETRY_KEYS = ("geometry.means", "geometry.scales", "geometry.quats", "geometry.opacities")
 VIEW_KEYS = ("views.w2c", "views.intrinsics")  # the mapping cameras (MapViews)
-LEVELS = ("coarse", "fine")  # the encoders have one head each
 
 
 class PrivacyError(RuntimeError):
@@ -221,10 +229,26 @@ class SceneModel:
         tensors, meta = private_tensors(self, views)
         return PrivateScene.from_tensors(tensors, meta, self.path)
 
+    def query_nets(self) -> QueryNets:
+        """The query-side nets of its private scene (what ``export_private`` writes beside it)."""
+        if self.features is None:
+            raise InputError(
+                "this model has no feature field (train the joint phase: gsffs train --stage all)",
+                self.path,
+            )
+        self.features.sync_prototype_heads()  # No SOpt: the query side assigns to these
+        return QueryNets(
+            self.features.encoders,
+            list(self.levels),
+            int(self.features.cfg.num_classes),
+            self.downscale,
+            self.path,
+        )
+
 
 @dataclass
 class PrivateScene:
-    """Geometry + one label per Gaussian per level + the query-side encoders."""
+    """Geometry + one label per Gaussian per level (the query-side nets are a file apart)."""
 
     means: torch.Tensor
     scales: torch.Tensor
@@ -232,7 +256,7 @@ class PrivateScene:
     opacities: torch.Tensor
     labels: dict[str, torch.Tensor]  # level -> [N] int64
     num_classes: int
-    encoders: FeatureEncoders
+    coarse_stride: int  # of the encoders the labels were made for: the coarse level's pixels
     path: Path
     downscale: float = 1.0
     views: MapViews | None = None  # the mapping cameras, where the file holds them
@@ -253,7 +277,6 @@ class PrivateScene:
             raise InputError(f"not a private scene file (kind={meta.get('kind')!r})", path)
         validate_private(tensors, meta, path)
         levels = list(meta["levels"])
-        enc = {k[len("encoders.") :]: v for k, v in tensors.items() if k.startswith("encoders.")}
         # float32 whatever float type the file used: rasterize takes one dtype for all
         return cls(
             tensors["geometry.means"].float(),
@@ -262,7 +285,7 @@ class PrivateScene:
             tensors["geometry.opacities"].float(),
             {lv: tensors[f"labels.{lv}"].long() for lv in levels},
             int(meta["num_classes"]),
-            FeatureEncoders.from_tensors(meta["encoders"], enc),
+            int(meta["coarse_stride"]),
             path,
             # files written before the downscale was recorded were localized at native size
             float(meta.get("downscale", 1.0)),
@@ -336,6 +359,19 @@ def load_model(path: str | Path) -> SceneModel | PrivateScene:
     return SceneModel(gaussians, filter_3d, meta, file, features)
 
 
+def load_query_nets(path: str | Path) -> QueryNets:
+    """The query-side nets at ``path``: a nets file; a private map (its
+    ``NAME.nets.safetensors`` beside it); or a run folder / full scene file (its own)."""
+    file = resolve_model_path(path)
+    kind = read_checkpoint_meta(file).get("kind")
+    if kind == NETS_KIND:
+        return QueryNets.load(file)
+    if kind == PRIVATE_KIND:
+        return QueryNets.load(nets_path(file))
+    model = load_model(file)
+    return model.query_nets()
+
+
 @torch.no_grad()
 def private_tensors(
     model: SceneModel, views: MapViews | None = None, levels: Sequence[str] | None = None
@@ -362,13 +398,11 @@ def private_tensors(
     for lv in kept:
         labels = field.prototypes[lv].hard_labels(model.level_channels(lv))
         tensors[f"labels.{lv}"] = labels.to(torch.int32).contiguous()
-    field.sync_prototype_heads()  # No SOpt: the query side assigns to these prototypes
-    tensors.update({f"encoders.{k}": v for k, v in field.encoders.tensors().items()})
     meta = {
         "kind": PRIVATE_KIND,
         "levels": kept,
         "num_classes": field.cfg.num_classes,
-        "encoders": field.encoders.config,
+        "coarse_stride": int(field.encoders.coarse_stride),
         "num_gaussians": len(model.gaussians),
         "downscale": model.downscale,
         "render_mode": model.render_mode,
@@ -384,8 +418,6 @@ BYTE_CLASSES = {
     "geometry": "centers, scales, rotations, opacities of the Gaussians",
     "labels": "one integer label per Gaussian per level",
     "views": "poses and intrinsics of the mapping cameras",
-    "encoders": "weights of the query-side 2D encoders and segmentation heads (for a No SOpt "
-    "scene: the K unit prototypes per level its heads assign features to)",
 }
 
 
@@ -397,8 +429,6 @@ def byte_class(name: str, levels: list[str]) -> str | None:
         return "labels"
     if name in VIEW_KEYS:
         return "views"
-    if name.startswith("encoders."):
-        return "encoders"
     return None
 
 
@@ -416,12 +446,19 @@ def export_private(
     path: str | Path,
     views: MapViews | None = None,
     levels: Sequence[str] | None = None,
+    nets: str | Path | None = None,
 ) -> dict:
-    """Write the private scene of a trained feature model (with the mapping ``views`` where
-    given: a server then localizes from the file alone; the labels of ``levels``, default
-    all); returns a storage report."""
+    """Write the private scene of a trained feature model to ``path`` (with the mapping
+    ``views`` where given: a server then localizes from the file alone; the labels of
+    ``levels``, default all) and its query-side nets to ``nets`` (default
+    ``query_nets.nets_path(path)``, a file apart: the clients' part); returns a storage
+    report."""
     tensors, meta = private_tensors(model, views, levels)
+    nets_file = Path(nets) if nets is not None else nets_path(path)
+    if nets_file.resolve() == Path(path).resolve():
+        raise InputError("the query nets need a file of their own, not the map's", nets_file)
     save_checkpoint(path, tensors, meta)
+    model.query_nets().save(nets_file)
     n = meta["num_gaussians"]
     classes = bytes_by_class(tensors, meta["levels"])
     per_gaussian = classes["geometry"] + classes["labels"]
@@ -431,7 +468,8 @@ def export_private(
         "bytes_by_class": classes,
         "private_geometry_and_labels_bytes": per_gaussian,
         "view_bytes": classes["views"],
-        "encoder_bytes": classes["encoders"],
+        "nets_path": str(nets_file),
+        "nets_bytes": nets_file.stat().st_size,
         "num_gaussians": n,
         "bytes_per_gaussian_private": per_gaussian / max(n, 1),
         "bytes_per_gaussian_full": Path(model.path).stat().st_size / max(n, 1),
@@ -455,7 +493,7 @@ PRIVATE_META = (
     MetaSpec("levels", "list[str]", rule=_level_names),
     MetaSpec("num_classes", "int", rule=at_least(1)),
     MetaSpec("num_gaussians", "int", rule=at_least(0)),
-    MetaSpec("encoders", "object"),
+    MetaSpec("coarse_stride", "int", rule=at_least(1)),
     MetaSpec("downscale", "number", required=False, rule=above(0)),
     MetaSpec("median_camera_distance", "number", required=False, rule=above(0)),
     MetaSpec("render_mode", "str", required=False, rule=one_of("gof", "ewa")),
@@ -482,25 +520,6 @@ FEATURE_RULES: dict[str, Rule] = {
     "coarse_resolution": at_least(2),
     "fine_resolution": at_least(2),
 }
-ENCODER_RULES: dict[str, Rule] = {
-    "backbone": one_of("conv", "dinov2"),
-    "dim": at_least(1),
-    "num_classes": at_least(1),
-    "proj_dim": at_least(1),
-    "conv_dims": each(at_least(1)),
-    "conv_depths": each(at_least(0)),
-    "fine_width": at_least(1),
-    "head_hidden": at_least(1),
-    "head": one_of("learned", "prototypes"),
-}
-
-
-def encoders_from_config(config: dict) -> FeatureEncoders:
-    """The encoders ``FeatureEncoders.from_tensors`` builds before it loads the weights."""
-    cfg = EncoderConfig.from_dict(config)
-    if cfg.backbone == "dinov2" and cfg.dinov2_config is None:
-        raise InputError("backbone 'dinov2' needs 'dinov2_config' (the saved model's config)")
-    return FeatureEncoders(cfg, _weights_from_tensors=True)
 
 
 def _private_geometry() -> list[TensorSpec]:
@@ -545,6 +564,14 @@ def _scene_gaussians() -> list[TensorSpec]:
 def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | Path | None) -> None:
     """Everything a private scene must hold and nothing more; else one InputError."""
     v = Validator(path)
+    if "encoders" in meta or any(name.startswith("encoders.") for name in tensors):
+        # gsffs before the map and its nets were split wrote them into one file
+        raise InputError(
+            "this private scene holds the query-side nets (encoder weights): a private map "
+            "holds geometry and labels only; export it again with gsffs export-private, which "
+            "writes the nets to a file of their own (NAME.nets.safetensors)",
+            path,
+        )
     v.meta(meta, PRIVATE_META)
     extra_meta = sorted(set(meta) - set(PRIVATE_META_KEYS))
     if extra_meta:
@@ -552,14 +579,7 @@ def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | P
             f"metadata a private scene must not hold: {extra_meta} (only {list(PRIVATE_META_KEYS)})"
         )
     v.done()
-    encoders, k, levels = meta["encoders"], meta["num_classes"], meta["levels"]
-    v.config(EncoderConfig, encoders, "encoders", ENCODER_RULES)
-    v.done()
-    enc_k = encoders.get("num_classes", EncoderConfig.num_classes)
-    if enc_k != k:  # the label renders and the heads' logits would not line up
-        v.add(f"metadata 'encoders.num_classes' is {enc_k}, but 'num_classes' is {k}")
-    encoder_specs = v.module("encoders.", lambda: encoders_from_config(encoders), "encoders")
-    v.done()
+    k, levels = meta["num_classes"], meta["levels"]
     v.symbols["N"] = (meta["num_gaussians"], "metadata num_gaussians")
     specs = _private_geometry() + _map_views()
     specs += [TensorSpec(f"labels.{lv}", INT, ("N",), (class_labels(k),)) for lv in levels]
@@ -572,15 +592,12 @@ def validate_private(tensors: dict[str, torch.Tensor], meta: dict, path: str | P
         v.done()
 
     def unexpected(names: list[str]) -> str:
-        forbidden = [n for n in names if not allowed_private_tensor(n, levels)]
-        if forbidden:
-            return (
-                f"holds tensors a private scene must not hold: {forbidden[:5]} (only geometry, "
-                "one label per Gaussian per level and the encoder weights)"
-            )
-        return f"holds encoder tensors its encoder config does not define: {names[:5]}"
+        return (
+            f"holds tensors a private scene must not hold: {names[:5]} (only geometry, one "
+            "label per Gaussian per level and the mapping cameras)"
+        )
 
-    v.tensors(tensors, specs + encoder_specs, unexpected)
+    v.tensors(tensors, specs, unexpected)
 
 
 def validate_scene(tensors: dict[str, torch.Tensor], meta: dict, path: str | Path | None) -> None:

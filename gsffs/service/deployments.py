@@ -59,7 +59,7 @@ def _warm_up(localizer, private) -> None:
     w2c = torch.as_tensor(views.w2c[0], dtype=torch.float32)
     labels = {}
     for lv in private.levels:
-        level_cam = cam.at_stride(private.encoders.coarse_stride) if lv == "coarse" else cam
+        level_cam = cam.at_stride(private.coarse_stride) if lv == "coarse" else cam
         with torch.no_grad():
             out = private.render_labels(lv, w2c, level_cam, n_threads=localizer.n_threads)
         labels[lv] = out.render.argmax(-1).numpy().astype(np.int64)

@@ -139,7 +139,14 @@ def _labels(localizer, i: int):
     scene = localizer.scene
     image, cam, mask = scene.load_image(i), scene.cameras[i], localizer.query_mask(i)
     levels = list(localizer.channels)
-    return query_labels(localizer.encoders, image, cam, scene.names[i], levels, mask)
+    return query_labels(
+        localizer.require_encoders("privacy localization of query images"),
+        image,
+        cam,
+        scene.names[i],
+        levels,
+        mask,
+    )
 
 
 def _start_serve_without_http() -> bool:

@@ -3,8 +3,10 @@
 A scene's id is its file's stem (``DIR/office.safetensors`` serves scene ``office``). Each file
 is validated whole by ``PrivateScene.load``; a full scene (one with appearance) is refused
 with the reason, as is a private scene without its mapping cameras (the server has no data
-folder to take them from). What a client downloads, the *client bundle*, is made here once:
-the query-side nets and the conventions (:mod:`gsffs.service.wire`), nothing else.
+folder to take them from). Its query-side nets, ``DIR/office.nets.safetensors`` (written by
+``gsffs export-private``), are what a client downloads: the *client bundle* is made here once
+from them, the nets and the conventions (:mod:`gsffs.service.wire`), nothing else. The
+localizer replicas get the map alone: they refine label maps and never run the nets.
 """
 
 from __future__ import annotations
@@ -64,23 +66,17 @@ class ServedScene:
     path: Path
 
 
-def client_bundle(scene_id: str, private) -> tuple[bytes, str]:
-    """The client bundle of a private scene and its digest (the ETag): its encoder weights
-    as a safetensors file whose gsffs metadata holds the config, levels, class count,
-    stride, downscale and conventions."""
+def client_bundle(scene_id: str, nets) -> tuple[bytes, str]:
+    """The client bundle of a scene's query nets (``gsffs.model.query_nets.QueryNets``) and
+    its digest (the ETag): the nets file with the scene id, wire version and conventions."""
     from gsffs.checkpoint import save_checkpoint
 
-    enc = private.encoders
-    tensors = {f"encoders.{k}": v for k, v in enc.tensors().items()}
+    tensors, meta = nets.tensors_and_meta()
     meta = {
+        **meta,
         "kind": BUNDLE_KIND,
         "wire": WIRE_VERSION,
         "scene": scene_id,
-        "encoders": enc.config,
-        "levels": list(private.levels),
-        "num_classes": int(private.num_classes),
-        "coarse_stride": int(enc.coarse_stride),
-        "downscale": float(private.downscale),
         "conventions": CONVENTIONS,
     }
     # save_checkpoint writes files only; the bytes are the file's (one format, one writer).
@@ -91,8 +87,9 @@ def client_bundle(scene_id: str, private) -> tuple[bytes, str]:
 
 
 def load_scene_file(path: Path) -> ServedScene:
-    """One private scene file, validated, with its client bundle."""
+    """One private scene file, validated, with its client bundle (from the nets beside it)."""
     from gsffs.checkpoint import read_checkpoint_meta
+    from gsffs.model.query_nets import QueryNets, nets_path
     from gsffs.model.scene_file import SCENE_KIND, PrivateScene
 
     scene_id = check_scene_id(path.stem, path)
@@ -109,12 +106,14 @@ def load_scene_file(path: Path) -> ServedScene:
             "take them from: export it again with gsffs export-private (it stores them)",
             path,
         )
-    bundle, etag = client_bundle(scene_id, private)
+    nets = QueryNets.load(nets_path(path))
+    nets.check_matches(private)
+    bundle, etag = client_bundle(scene_id, nets)
     facts = SceneFacts(
         id=scene_id,
         levels=tuple(private.levels),
         num_classes=int(private.num_classes),
-        coarse_stride=int(private.encoders.coarse_stride),
+        coarse_stride=int(private.coarse_stride),
         downscale=float(private.downscale),
         num_gaussians=int(len(private.means)),
         num_views=len(private.views),
@@ -126,12 +125,17 @@ def load_scene_file(path: Path) -> ServedScene:
 
 
 def load_scene_dir(folder: str | Path) -> dict[str, ServedScene]:
-    """Every ``*.safetensors`` file of ``folder`` (hidden files aside) by scene id."""
+    """Every ``*.safetensors`` file of ``folder`` (hidden files and the maps' nets files
+    aside) by scene id."""
+    from gsffs.model.query_nets import NETS_SUFFIX
+
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError("scene folder not found", folder)
     files = sorted(
-        p for p in folder.glob("*.safetensors") if p.is_file() and not p.name.startswith(".")
+        p
+        for p in folder.glob("*.safetensors")
+        if p.is_file() and not p.name.startswith(".") and not p.name.endswith(NETS_SUFFIX)
     )
     if not files:
         raise InputError("no private scene files (*.safetensors) in this folder", folder)
