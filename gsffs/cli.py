@@ -622,6 +622,8 @@ def localize(args: argparse.Namespace) -> int:
     nets = None
     if args.nets is not None and not isinstance(model, PrivateScene):
         raise InputError("--nets goes with a private scene (a full model has its own nets)")
+    if args.nets is not None and args.query_labels:
+        raise InputError("--nets turns query images into labels: --query-labels needs none")
     if isinstance(model, PrivateScene) and not args.query_labels:
         nets = QueryNets.load(args.nets or nets_path(model.path))  # the client's part
     downscale = model.downscale if args.downscale is None else args.downscale

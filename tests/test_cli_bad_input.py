@@ -333,6 +333,8 @@ def test_query_labels_writes_what_the_client_sends(run, tmp_path, capsys):
         (["--model", run["private"], "--query-labels", out], "holds no mapping views"),
         (["--model", private, "--query-labels", empty], "no query label files"),
         (["--model", private, "--query-labels", out, "--workers", "2"], "--workers"),
+        (["--model", private, "--query-labels", out, "--nets", private], "needs none"),
+        (["--model", run["run"], "--data", run["data"], "--nets", private], "its own nets"),
     ]
     for argv, words in cases:
         rc, err = run_cli(capsys, "localize", *argv, "--out", tmp_path / "x.txt", *FAST)

@@ -64,9 +64,10 @@ class AuditConfig:
     # of the model's): label renders and the client's segmentation carry these levels only.
     private_levels: list[str] = field(default_factory=list)
     # Whose query-side nets map the attacker's images: "target", the held-out scene's own
-    # (every client holds them, and the private file ships them); "other", the next held-out
+    # (every client holds them; the private map does not); "other", the next held-out
     # scene's (needs two or more): an attacker who holds the map but not its nets, with a
-    # trained scene of its own, as in the paper's protocol.
+    # trained scene of its own, as in the paper's protocol ("target" scores that case for
+    # the labels as well: the labels_without_nets row).
     attacker_nets: str = "target"
     log_interval: int = 20
     family: FamilyConfig = field(default_factory=FamilyConfig)

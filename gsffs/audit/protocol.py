@@ -5,23 +5,27 @@ input kind (``gsffs.audit.inputs``) and held-out (target) scene, trained on (map
 pairs and scored on the target's own maps by PSNR and SSIM of its reconstructions against
 the real images. Scored maps are made at the target's real poses: RGB and features rendered
 from the full scene, labels rendered from the private scene file (exported here, then read
-back, as an attacker would), the 2D segmentation of the private file's nets on the image.
+back, as an attacker would), the 2D segmentation of the scene's query nets on the image.
 
 The attacker learns from images it owns, never the target's: the corpus (generated rooms of
 varied layout and light, real scenes given as ``corpus``, the images of ``train_runs``, or,
 with one scene only, the views of one part of it split by camera position,
 ``inputs.split_views``). It turns them into the target's map spaces with the target's own
-query-side nets, which ship in the private file and in every client (``inputs.image_maps``);
-each scene's features and label numbering are its own, so another scene's maps would teach
-nothing about the target's. The RGB reference learns from the images themselves (an RGB
-render is an image), once for all targets.
+query-side nets, which every client holds (``inputs.image_maps``; the private map itself
+holds none): each scene's features and label numbering are its own, so another scene's maps
+teach little about the target's. The RGB reference learns from the images themselves (an RGB
+render is an image), once for all targets. With two or more held-out scenes the label renders
+are also scored as the map alone yields them (``labels_without_nets``: decoded by another
+scene's label inverter, the attacker who holds the private map but not its nets).
 
 The attack counts only if it works: the gate (``GATE_DB``) asks RGB and feature inversion
 to beat the constant image (the corpus's mean colour) by 6 and 3 dB on the held-out scenes.
 
-Everything lands in ``out``: ``audit.json`` (with ``gate``, ``label_vs_feature_db`` and the
-``comparison`` at the top level), ``audit.md``, ``examples/*.png`` (original / from features
-/ from labels), ``inverters/<target>_<kind>.safetensors``, ``private/<target>.safetensors``.
+Everything lands in ``out``: ``audit.json`` (with ``gate``, ``label_vs_feature_db``,
+``label_without_nets_vs_feature_db`` and the ``comparison`` at the top level), ``audit.md``,
+``examples/*.png`` (original / from features / from labels),
+``inverters/<target>_<kind>.safetensors``, ``private/<target>.safetensors`` and its
+``private/<target>.nets.safetensors``.
 """
 
 from __future__ import annotations
@@ -307,7 +311,12 @@ def run_audit(
         else:
             eval_views[t.name] = subsample(all_views, cfg.max_views_per_scene)
     if len(splits) == len(targets) and not train_only and not corpus:
-        mode = "one scene, two disjoint parts by camera position"
+        mode = (
+            "one scene, two disjoint parts by camera position"
+            if len(targets) == 1
+            else "each scene in two disjoint parts by camera position: one part's images in "
+            "the corpus, the other part scored"
+        )
     elif splits:
         mode = "corpus + one part of the held-out scene; scored on its other part"
     else:
@@ -604,6 +613,15 @@ def markdown_report(report: dict, out: Path) -> str:
             f"{_fmt(c['label_ssim'], 3)} (target < {c['target_label_ssim_below']}: {ssim_ok}); "
             "the attacker holds the scene's query nets (any client does)."
         )
+        if "widest_gap_db" in c:
+            lines += [
+                "",
+                f"Against this attack the gap can be at most {_fmt(c['widest_gap_db'])} dB "
+                "(labels that taught the inverter no more than the mean colour would score the "
+                f"constant image), and the constant image's own SSIM is "
+                f"{_fmt(c['constant_ssim'], 3)}: a label score below the constant image's says "
+                "the inverter did worse than the mean colour.",
+            ]
         if "map_alone" in c:
             m = c["map_alone"]
             lines += [
@@ -615,14 +633,6 @@ def markdown_report(report: dict, out: Path) -> str:
                 f"{m['label_above_constant_db']:+.2f} dB over the constant image, SSIM "
                 f"{_fmt(m['label_ssim'], 3)} "
                 f"(target: {'met' if m['meets_label_ssim_target'] else 'NOT met'}).",
-            ]
-        if "widest_gap_db" in c:
-            lines += [
-                "",
-                f"Against this attack the gap can be at most {_fmt(c['widest_gap_db'])} dB "
-                "(labels that taught the inverter no more than the mean colour would score the "
-                f"constant image), and the constant image's own SSIM is "
-                f"{_fmt(c['constant_ssim'], 3)}.",
             ]
         lines.append("")
     lines += [
