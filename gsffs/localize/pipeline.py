@@ -39,6 +39,7 @@ from gsffs.localize.refine import (
 )
 from gsffs.localize.retrieval import gem_pool, label_descriptor, thumbnail_descriptor, top_k
 from gsffs.localize.search import search, view_spacing_deg
+from gsffs.model.encoders import FeatureEncoders
 from gsffs.model.query_nets import QueryNets
 from gsffs.model.scene_file import MapViews, PrivateScene, SceneModel, load_model
 from gsffs.render import rasterize
@@ -161,7 +162,7 @@ class Localizer:
             enc = encoders(torch.from_numpy(image).permute(2, 0, 1)[None])
         return gem_pool(enc["coarse"][0]).numpy()
 
-    def require_encoders(self, what: str):
+    def require_encoders(self, what: str) -> FeatureEncoders:
         """The query-side encoders, or an error saying that ``what`` needs them."""
         if self.encoders is None:
             raise InputError(

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -28,6 +29,9 @@ from gsffs.checkpoint import load_checkpoint, save_checkpoint
 from gsffs.errors import InputError
 from gsffs.model.encoders import EncoderConfig, FeatureEncoders
 from gsffs.model.validate import MetaSpec, Rule, Validator, above, at_least, each, one_of
+
+if TYPE_CHECKING:  # the map's module imports this one
+    from gsffs.model.scene_file import PrivateScene
 
 NETS_KIND = "gsffs.query_nets"
 NETS_SUFFIX = ".nets.safetensors"
@@ -136,7 +140,7 @@ class QueryNets:
             encoders, list(meta["levels"]), int(meta["num_classes"]), float(meta["downscale"]), path
         )
 
-    def check_matches(self, private) -> None:
+    def check_matches(self, private: PrivateScene) -> None:
         """Raise unless these nets label queries the way ``private`` (a ``PrivateScene``)
         labels its Gaussians: same classes, stride and resolution, every map level headed."""
         problems = []
