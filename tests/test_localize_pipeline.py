@@ -334,6 +334,7 @@ def test_a_private_scene_of_one_level_holds_and_localizes_with_that_level(traine
         _nets(coarse).encoders, scene.load_image(i), scene.cameras[i], "q.png", coarse.levels
     )
     assert set(q.labels) == {"coarse"}
+    assert _nets(coarse).levels == ["coarse"]  # what gsffs query-labels and the service send
     best, _ = server.localize_labels(q)
     assert [lv["level"] for lv in best.levels if not lv["level"].startswith("search")] == ["coarse"]
     assert np.isfinite(best.w2c).all() and best.levels[-1]["steps"] > 0

@@ -416,6 +416,7 @@ def run_audit(
             )
     del label_maps
 
+    scored = [*kinds, MAP_ONLY] if MAP_ONLY in results[targets[0].name] else kinds
     summary = {
         kind: {
             "title": KIND_TITLES[kind],
@@ -425,7 +426,7 @@ def run_audit(
                 np.mean([results[t][kind]["above_constant_db"] for t in results])
             ),
         }
-        for kind in [*kinds, *([MAP_ONLY] if MAP_ONLY in results[targets[0].name] else [])]
+        for kind in scored
     }
     gate = {"thresholds_db": dict(GATE_DB), "passed": None}
     for kind, key in (("rgb", "rgb_above_constant_db"), ("features", "feature_above_constant_db")):

@@ -229,8 +229,10 @@ class SceneModel:
         tensors, meta = private_tensors(self, views)
         return PrivateScene.from_tensors(tensors, meta, self.path)
 
-    def query_nets(self) -> QueryNets:
-        """The query-side nets of its private scene (what ``export_private`` writes beside it)."""
+    def query_nets(self, levels: Sequence[str] | None = None) -> QueryNets:
+        """The query-side nets of its private scene (what ``export_private`` writes beside it),
+        labelling ``levels`` (default: all the model's; a private scene of fewer levels gets
+        nets that label those only, so its clients send no more than the map holds)."""
         if self.features is None:
             raise InputError(
                 "this model has no feature field (train the joint phase: gsffs train --stage all)",
@@ -239,7 +241,7 @@ class SceneModel:
         self.features.sync_prototype_heads()  # No SOpt: the query side assigns to these
         return QueryNets(
             self.features.encoders,
-            list(self.levels),
+            list(self.levels) if levels is None else list(levels),
             int(self.features.cfg.num_classes),
             self.downscale,
             self.path,
@@ -458,7 +460,7 @@ def export_private(
     if nets_file.resolve() == Path(path).resolve():
         raise InputError("the query nets need a file of their own, not the map's", nets_file)
     save_checkpoint(path, tensors, meta)
-    model.query_nets().save(nets_file)
+    model.query_nets(meta["levels"]).save(nets_file)
     n = meta["num_gaussians"]
     classes = bytes_by_class(tensors, meta["levels"])
     per_gaussian = classes["geometry"] + classes["labels"]
